@@ -1,0 +1,641 @@
+"""d-AmsGrad: AMSGrad whose maximum second momentum decays (Kobayashi, eq. momentum_dmax).
+
+Per parameter tensor ``theta`` with gradient ``g`` at step ``t``::
+
+    g     <- g + weight_decay * theta
+    m     <- beta1 * m + (1 - beta1) * g              (k_dof = inf)
+    m     <- beta_w * m + (1 - beta_w) * g            (k_dof finite: t-Adam's Student-t momentum)
+    v     <- beta2 * v + (1 - beta2) * g**2
+    v_max <- max(beta3 * v_max, v)
+    theta <- theta - lr / (1 - beta1**t) * m / (sqrt(v_max / (1 - beta2**t)) + eps)
+
+``beta3 <= beta2`` is Adam, ``beta3 = 1`` is AMSGrad.
+
+The arithmetic lives in one function per implementation path (per-tensor loop, multi-tensor
+``torch._foreach_*``, and torch's fused Adam kernel); :class:`DAmsGrad` validates, owns the state
+and picks the path.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, cast
+
+import torch
+from torch import Tensor
+from torch.optim.optimizer import (
+    Optimizer,
+    ParamsT,
+    _default_to_fused_or_foreach,
+    _get_fused_kernels_supported_devices,
+    _get_scalar_dtype,
+    _get_value,
+)
+
+__all__ = ["DAmsGrad", "ReplacementCount"]
+
+#: the hyperparameters each param group carries, beside ``params``
+_GROUP_KEYS = ("lr", "betas", "beta3", "eps", "weight_decay", "k_dof")
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def validate_hyperparameters(group: dict[str, Any]) -> None:
+    """Raise a ``ValueError`` naming the first invalid hyperparameter of a param group.
+
+    :param group: a param group (or the optimizer's defaults)
+    """
+    lr = group["lr"]
+    if isinstance(lr, Tensor):
+        if lr.numel() != 1:
+            raise ValueError("lr as a Tensor must have one element")
+        lr = float(lr)
+    if not _is_number(lr) or not lr >= 0.0:
+        raise ValueError(f"Invalid learning rate lr={group['lr']!r}: it must be >= 0")
+    eps = group["eps"]
+    if not _is_number(eps) or not eps >= 0.0:
+        raise ValueError(f"Invalid epsilon eps={eps!r}: it must be >= 0")
+    betas = group["betas"]
+    if not isinstance(betas, (tuple, list)) or len(betas) != 2:
+        raise ValueError(f"Invalid betas={betas!r}: it must be a pair (beta1, beta2)")
+    for index, beta in enumerate(betas):
+        if not _is_number(beta) or not 0.0 <= beta < 1.0:
+            raise ValueError(f"Invalid beta parameter at index {index}: betas={betas!r}, each must lie in [0, 1)")
+    beta3 = group["beta3"]
+    if not _is_number(beta3) or not 0.0 <= beta3 <= 1.0:
+        raise ValueError(f"Invalid beta3={beta3!r}: it must lie in [0, 1]")
+    k_dof = group["k_dof"]
+    if not _is_number(k_dof) or not k_dof > 0.0:
+        raise ValueError(f"Invalid k_dof={k_dof!r}: it must be > 0 (math.inf for the usual momentum)")
+    weight_decay = group["weight_decay"]
+    if not _is_number(weight_decay) or not weight_decay >= 0.0:
+        raise ValueError(f"Invalid weight_decay={weight_decay!r}: it must be >= 0")
+
+
+@dataclass
+class ReplacementCount:
+    """How often ``v_max`` was replaced by ``v_t`` for one parameter tensor since the last reset.
+
+    :param param: the parameter tensor
+    :param group_index: index of its param group
+    :param replaced: elements (summed over steps) where ``v_t >= beta3 * v_max_{t-1}``
+    :param total: elements (summed over steps) that were updated
+    """
+
+    param: Tensor
+    group_index: int
+    replaced: int
+    total: int
+
+    @property
+    def rate(self) -> float:
+        """Fraction of replaced elements (``nan`` when nothing was counted)."""
+        return self.replaced / self.total if self.total else math.nan
+
+
+@dataclass
+class _GroupTensors:
+    """The tensors of one param group that take part in a step, cached between steps."""
+
+    path: str
+    params: list[Tensor]
+    exp_avgs: list[Tensor]
+    exp_avg_sqs: list[Tensor]
+    max_exp_avg_sqs: list[Tensor]
+    state_steps: list[Tensor]
+    t_weights: list[Tensor]
+    numels: list[int]
+    total_numel: int
+    counters: list[Tensor] = field(default_factory=list)
+    counted_steps: int = 0
+
+
+def _t_momentum_weights(
+    grads: list[Tensor],
+    exp_avgs: list[Tensor],
+    exp_avg_sqs: list[Tensor],
+    t_weights: list[Tensor],
+    numels: list[int],
+    *,
+    beta1: float,
+    eps: float,
+    k_dof: float,
+) -> tuple[list[Tensor], list[Tensor]]:
+    """Student-t weights of t-Adam for each tensor, with ``m`` and ``v`` of the previous step.
+
+    ``w = (nu + d) / (nu + sum((g - m)^2 / (v + eps)))`` with ``d = numel`` and ``nu = k_dof * d``;
+    ``W <- beta1 * (W + w)`` is updated in place.
+
+    :return: ``(1 - beta_w, W_old / W_new)`` per tensor, as 0-dim tensors on the parameters' device;
+        ``beta_w = W_old / (W_old + w)``
+    """
+    sq_dist = torch._foreach_sub(grads, exp_avgs)
+    torch._foreach_mul_(sq_dist, sq_dist)
+    torch._foreach_div_(sq_dist, torch._foreach_add(exp_avg_sqs, eps))
+    # the norm of non-negative entries with ord=1 is their sum: one reduction per tensor, no host sync
+    weights = list(torch._foreach_norm(sq_dist, 1))
+    del sq_dist
+    torch._foreach_add_(weights, [k_dof * d for d in numels])
+    torch._foreach_reciprocal_(weights)
+    torch._foreach_mul_(weights, [(k_dof + 1.0) * d for d in numels])
+    new_totals = torch._foreach_add(t_weights, weights)
+    one_minus_beta_w = torch._foreach_div(weights, new_totals)
+    torch._foreach_mul_(new_totals, beta1)
+    old_over_new = torch._foreach_div(t_weights, new_totals)
+    torch._foreach_copy_(t_weights, new_totals)
+    return list(one_minus_beta_w), list(old_over_new)
+
+
+def _count_replacements(counters: list[Tensor], exp_avg_sqs: list[Tensor], max_exp_avg_sqs: list[Tensor]) -> None:
+    """Subtract, per tensor, the number of elements whose ``v_max`` was *not* replaced by ``v``.
+
+    After ``v_max <- max(beta3 * v_max, v)`` an element was replaced exactly where ``v_max == v``;
+    the ord-0 norm of the difference counts the others in one reduction per tensor. The owner adds
+    the number of updated elements on the host, so a counter never needs a sync per step.
+    """
+    kept = torch._foreach_norm(torch._foreach_sub(max_exp_avg_sqs, exp_avg_sqs), 0, dtype=torch.float64)
+    torch._foreach_sub_(counters, kept)
+
+
+def _single_tensor_damsgrad(
+    params: list[Tensor],
+    grads: list[Tensor],
+    tensors: _GroupTensors,
+    *,
+    beta1: float,
+    beta2: float,
+    beta3: float,
+    lr: float,
+    weight_decay: float,
+    eps: float,
+    k_dof: float,
+    track: bool,
+) -> None:
+    for i, param in enumerate(params):
+        grad = grads[i]
+        exp_avg = tensors.exp_avgs[i]
+        exp_avg_sq = tensors.exp_avg_sqs[i]
+        max_exp_avg_sq = tensors.max_exp_avg_sqs[i]
+        step_t = tensors.state_steps[i]
+        step_t += 1
+        if weight_decay != 0:
+            grad = grad.add(param, alpha=weight_decay)
+        if math.isinf(k_dof):
+            exp_avg.lerp_(grad, 1 - beta1)
+        else:
+            t_weight = tensors.t_weights[i]
+            d = grad.numel()
+            sq_dist = (grad - exp_avg).square_().div_(exp_avg_sq + eps).sum()
+            w = ((k_dof + 1.0) * d / (k_dof * d + sq_dist)).to(t_weight.dtype)
+            new_total = t_weight + w
+            exp_avg.lerp_(grad, (w / new_total).to(exp_avg.dtype))
+            t_weight.copy_(new_total * beta1)
+        exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        if beta3 != 1.0:
+            max_exp_avg_sq.mul_(beta3)
+        torch.maximum(max_exp_avg_sq, exp_avg_sq, out=max_exp_avg_sq)
+        if track:
+            _count_replacements(tensors.counters[i : i + 1], [exp_avg_sq], [max_exp_avg_sq])
+
+        step = _get_value(step_t)
+        step_size = lr / (1 - beta1**step)
+        bias_correction2_sqrt = (1 - beta2**step) ** 0.5
+        denom = (max_exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(eps)
+        param.addcdiv_(exp_avg, denom, value=-step_size)
+
+
+def _multi_tensor_damsgrad(
+    params: list[Tensor],
+    grads: list[Tensor],
+    tensors: _GroupTensors,
+    *,
+    beta1: float,
+    beta2: float,
+    beta3: float,
+    lr: float,
+    weight_decay: float,
+    eps: float,
+    k_dof: float,
+    track: bool,
+) -> None:
+    steps = tensors.state_steps
+    if steps[0].is_cpu:
+        # a CPU tensor scalar takes the fast overload instead of wrapping 1 once per tensor
+        torch._foreach_add_(steps, torch.tensor(1.0), alpha=1.0)
+    else:
+        torch._foreach_add_(steps, 1)
+    if weight_decay != 0:
+        grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
+    if math.isinf(k_dof):
+        torch._foreach_lerp_(tensors.exp_avgs, grads, 1 - beta1)
+    else:
+        one_minus_beta_w, _ = _t_momentum_weights(
+            grads, tensors.exp_avgs, tensors.exp_avg_sqs, tensors.t_weights, tensors.numels,
+            beta1=beta1, eps=eps, k_dof=k_dof,
+        )  # fmt: skip
+        torch._foreach_lerp_(tensors.exp_avgs, grads, one_minus_beta_w)
+    torch._foreach_mul_(tensors.exp_avg_sqs, beta2)
+    torch._foreach_addcmul_(tensors.exp_avg_sqs, grads, grads, 1 - beta2)
+    del grads
+    if beta3 != 1.0:
+        torch._foreach_mul_(tensors.max_exp_avg_sqs, beta3)
+    torch._foreach_maximum_(tensors.max_exp_avg_sqs, tensors.exp_avg_sqs)
+    if track:
+        _count_replacements(tensors.counters, tensors.exp_avg_sqs, tensors.max_exp_avg_sqs)
+
+    step_values = [_get_value(step) for step in steps]
+    step_sizes = [-lr / (1 - beta1**step) for step in step_values]
+    bias_correction2_sqrt = [(1 - beta2**step) ** 0.5 for step in step_values]
+    denom = torch._foreach_sqrt(tensors.max_exp_avg_sqs)
+    torch._foreach_div_(denom, bias_correction2_sqrt)
+    torch._foreach_add_(denom, eps)
+    torch._foreach_addcdiv_(params, tensors.exp_avgs, denom, step_sizes)
+
+
+def _fused_damsgrad(
+    params: list[Tensor],
+    grads: list[Tensor],
+    tensors: _GroupTensors,
+    *,
+    beta1: float,
+    beta2: float,
+    beta3: float,
+    lr: float,
+    weight_decay: float,
+    eps: float,
+    k_dof: float,
+    track: bool,
+) -> None:
+    # torch's fused AMSGrad kernel computes max(v_max, v): scaling v_max by beta3 first makes it d-AmsGrad.
+    if beta3 != 1.0:
+        torch._foreach_mul_(tensors.max_exp_avg_sqs, beta3)
+    if not math.isinf(k_dof) and beta1 != 0.0:
+        decayed_grads = grads if weight_decay == 0 else list(torch._foreach_add(grads, params, alpha=weight_decay))
+        _, old_over_new = _t_momentum_weights(
+            decayed_grads, tensors.exp_avgs, tensors.exp_avg_sqs, tensors.t_weights, tensors.numels,
+            beta1=beta1, eps=eps, k_dof=k_dof,
+        )  # fmt: skip
+        # The kernel applies m <- beta1 * m + (1 - beta1) * g. Moving m to
+        # m' = (beta_w / beta1) * m + (1 - beta_w / beta1) * g beforehand makes that
+        # beta_w * m + (1 - beta_w) * g, and beta_w / beta1 = W_old / W_new.
+        torch._foreach_neg_(old_over_new)
+        torch._foreach_add_(old_over_new, 1.0)
+        torch._foreach_lerp_(tensors.exp_avgs, decayed_grads, old_over_new)
+        del decayed_grads
+    torch._foreach_add_(tensors.state_steps, 1)
+    torch._fused_adam_(
+        params,
+        grads,
+        tensors.exp_avgs,
+        tensors.exp_avg_sqs,
+        tensors.max_exp_avg_sqs,
+        tensors.state_steps,
+        amsgrad=True,
+        lr=lr,
+        beta1=beta1,
+        beta2=beta2,
+        weight_decay=weight_decay,
+        eps=eps,
+        maximize=False,
+    )
+    if track:
+        _count_replacements(tensors.counters, tensors.exp_avg_sqs, tensors.max_exp_avg_sqs)
+
+
+_StepFunction = Callable[..., None]
+
+#: implementation paths by name; ``DAmsGrad._path`` picks one per step
+IMPLEMENTATIONS: dict[str, _StepFunction] = {
+    "single_tensor": _single_tensor_damsgrad,
+    "foreach": _multi_tensor_damsgrad,
+    "fused": _fused_damsgrad,
+}
+
+
+class DAmsGrad(Optimizer):
+    """d-AmsGrad (Kobayashi), optionally with t-Adam's Student-t first momentum (td-AmsGrad).
+
+    ``beta3 <= beta2`` reproduces :class:`torch.optim.Adam`, ``beta3 = 1`` reproduces
+    ``torch.optim.Adam(amsgrad=True)``; values in between decay the maximum second momentum so the
+    learning rate recovers when gradients shrink.
+
+    :param params: iterable of parameters or param groups (each group may set its own ``lr``,
+        ``betas``, ``beta3``, ``eps``, ``weight_decay``, ``k_dof``)
+    :param lr: learning rate
+    :param betas: decay rates ``(beta1, beta2)`` of the first and second momentum, each in [0, 1)
+    :param beta3: decay rate of the maximum second momentum, in [0, 1]
+    :param eps: term added to the denominator
+    :param weight_decay: L2 penalty added to the gradient (as ``torch.optim.Adam``'s ``weight_decay``)
+    :param k_dof: degrees of freedom per element of t-Adam's Student-t momentum; ``math.inf`` gives
+        the usual exponential moving average
+    :param foreach: ``True`` forces the multi-tensor path, ``False`` rules it out; ``None`` lets the
+        optimizer pick
+    :param fused: ``True`` forces the path on torch's fused Adam kernel, ``False`` rules it out;
+        ``None`` lets the optimizer pick (fused wherever the kernel takes every parameter)
+    :param track_replacements: count how often ``v_max`` is replaced by ``v_t`` (read with
+        :meth:`replacement_rate`); the counters stay on the parameters' device
+    """
+
+    def __init__(
+        self,
+        params: ParamsT,
+        lr: float | Tensor = 1e-3,
+        betas: tuple[float, float] = (0.9, 0.999),
+        beta3: float = 0.99999,
+        eps: float = 1e-8,
+        weight_decay: float = 0.0,
+        k_dof: float = math.inf,
+        *,
+        foreach: bool | None = None,
+        fused: bool | None = None,
+        track_replacements: bool = True,
+    ) -> None:
+        if foreach and fused:
+            raise ValueError("foreach=True and fused=True cannot be set together")
+        defaults = dict(
+            lr=lr,
+            betas=tuple(betas) if isinstance(betas, (tuple, list)) else betas,
+            beta3=beta3,
+            eps=eps,
+            weight_decay=weight_decay,
+            k_dof=float(k_dof) if _is_number(k_dof) else k_dof,
+            foreach=foreach,
+            fused=fused,
+        )
+        validate_hyperparameters(defaults)
+        self.track_replacements = track_replacements
+        self._cache: dict[int, tuple[tuple[int, ...], _GroupTensors]] = {}
+        self._counters: dict[Tensor, Tensor] = {}
+        self._counted: dict[Tensor, int] = {}
+        super().__init__(params, defaults)
+
+    # ------------------------------------------------------------------ setup and validation
+    def add_param_group(self, param_group: dict[str, Any]) -> None:
+        """Add a param group after validating its hyperparameters (see :class:`DAmsGrad`).
+
+        :param param_group: the group: ``params`` and any hyperparameter to override
+        """
+        merged = {**self.defaults, **{k: v for k, v in param_group.items() if k != "params"}}
+        validate_hyperparameters(merged)
+        if "betas" in param_group:
+            param_group["betas"] = tuple(param_group["betas"])
+        if _is_number(param_group.get("k_dof")):
+            param_group["k_dof"] = float(param_group["k_dof"])
+        super().add_param_group(param_group)
+        if self.param_groups[-1]["fused"]:
+            for p in self.param_groups[-1]["params"]:
+                self._check_fused(p)
+        if getattr(self, "_cache", None) is not None:
+            self._drop_cache()
+
+    @staticmethod
+    def _check_fused(p: Tensor) -> None:
+        devices = _get_fused_kernels_supported_devices()
+        if p.device.type not in devices or not torch.is_floating_point(p) or p.is_complex():
+            raise RuntimeError(
+                f"fused=True needs real floating point parameters on one of {devices}; got {p.dtype} on {p.device.type}"
+            )
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        super().__setstate__(state)
+        self.__dict__.setdefault("track_replacements", True)
+        self._cache = {}
+        self._counters = {}
+        self._counted = {}
+        for group in self.param_groups:
+            group.setdefault("foreach", None)
+            group.setdefault("fused", None)
+
+    @staticmethod
+    def _path(group: dict[str, Any], params: list[Tensor]) -> str:
+        """The implementation path for these parameters: forced by ``fused`` / ``foreach``, or the
+        fastest one that serves them (fused, then foreach, then the per-tensor loop)."""
+        if group["fused"]:
+            return "fused"
+        if group["foreach"] is not None:
+            return "foreach" if group["foreach"] else "single_tensor"
+        fused, foreach = _default_to_fused_or_foreach(params, differentiable=False, use_fused=group["fused"] is None)
+        if fused:
+            return "fused"
+        native = all(type(p) in (Tensor, torch.nn.Parameter) for p in params)
+        return "foreach" if foreach or native else "single_tensor"
+
+    # ------------------------------------------------------------------ state
+    def _group_tensors(self, index: int, group: dict[str, Any], params: list[Tensor]) -> _GroupTensors:
+        key = tuple(id(p) for p in params)
+        cached = self._cache.get(index)
+        if cached is not None:
+            if cached[0] == key:
+                return cached[1]
+            self._flush_counted(cached[1])
+        path = self._path(group, params)
+        fused = path == "fused"
+        if fused:
+            for p in params:
+                self._check_fused(p)
+        beta1 = group["betas"][0]
+        step_dtype = _get_scalar_dtype(is_fused=fused)
+        for p in params:
+            state = self.state[p]
+            if len(state) == 0:
+                zeros = [torch.zeros_like(p, memory_format=torch.preserve_format) for _ in range(3)]
+                state["step"] = torch.zeros((), dtype=step_dtype)
+                state["exp_avg"], state["exp_avg_sq"], state["max_exp_avg_sq"] = zeros
+                state["t_weight"] = torch.tensor(beta1 / (1 - beta1), dtype=p.dtype, device=p.device)
+            # torch's fused kernel reads `step` on the parameter's device; the other paths read it on the host
+            step_device = p.device if fused else torch.device("cpu")
+            if state["step"].device != step_device or state["step"].dtype != step_dtype:
+                state["step"] = state["step"].to(device=step_device, dtype=step_dtype)
+        states = [self.state[p] for p in params]
+        tensors = _GroupTensors(
+            path=path,
+            params=params,
+            exp_avgs=[s["exp_avg"] for s in states],
+            exp_avg_sqs=[s["exp_avg_sq"] for s in states],
+            max_exp_avg_sqs=[s["max_exp_avg_sq"] for s in states],
+            state_steps=[s["step"] for s in states],
+            t_weights=[s["t_weight"] for s in states],
+            numels=[p.numel() for p in params],
+            total_numel=sum(p.numel() for p in params),
+        )
+        self._cache[index] = (key, tensors)
+        return tensors
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Load a DAmsGrad or :class:`torch.optim.Adam` state dict.
+
+        From an Adam state dict (with or without ``amsgrad``) the moments carry over, a missing
+        ``max_exp_avg_sq`` starts from ``exp_avg_sq``, and ``beta3`` / ``k_dof`` keep the values
+        this optimizer was built with. The implementation path stays this optimizer's own.
+
+        :param state_dict: the state dict
+        """
+        own = [{key: group[key] for key in ("beta3", "k_dof", "foreach", "fused")} for group in self.param_groups]
+        saved_groups = state_dict["param_groups"]
+        super().load_state_dict(state_dict)
+        for group, saved, kept in zip(self.param_groups, saved_groups, own):
+            for key, value in kept.items():
+                if key not in saved or key in ("foreach", "fused"):
+                    group[key] = value
+            for adam_only in ("amsgrad", "maximize", "capturable", "differentiable", "decoupled_weight_decay"):
+                group.pop(adam_only, None)
+            validate_hyperparameters(group)
+            beta1 = group["betas"][0]
+            for p in group["params"]:
+                state = self.state.get(p)
+                if not state:
+                    continue
+                missing = {"exp_avg", "exp_avg_sq", "step"} - state.keys()
+                if missing:
+                    raise RuntimeError(f"state_dict lacks {sorted(missing)} for a parameter of shape {tuple(p.shape)}")
+                if not isinstance(state["step"], Tensor):
+                    state["step"] = torch.tensor(float(state["step"]), dtype=_get_scalar_dtype())
+                if "max_exp_avg_sq" not in state:
+                    state["max_exp_avg_sq"] = state["exp_avg_sq"].clone(memory_format=torch.preserve_format)
+                if "t_weight" not in state:
+                    state["t_weight"] = torch.tensor(beta1 / (1 - beta1), dtype=p.dtype, device=p.device)
+        self._drop_cache()
+
+    # ------------------------------------------------------------------ the step
+    @torch.no_grad()
+    def step(self, closure: Callable[[], float] | None = None) -> float | None:  # type: ignore[override]
+        """Perform one optimization step.
+
+        Every gradient is checked before any parameter or state changes.
+
+        :param closure: re-evaluates the model and returns the loss
+        :return: the loss returned by ``closure``, if given
+        """
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+
+        stepped: list[tuple[int, dict[str, Any], list[Tensor], list[Tensor]]] = []
+        for index, group in enumerate(self.param_groups):
+            params = [p for p in group["params"] if p.grad is not None]
+            if not params:
+                continue
+            grads = cast(list[Tensor], [p.grad for p in params])
+            for p, g in zip(params, grads):
+                if g.is_sparse:
+                    raise RuntimeError("DAmsGrad does not support sparse gradients")
+                if p.is_complex():
+                    raise RuntimeError("DAmsGrad does not support complex parameters")
+            stepped.append((index, group, params, grads))
+
+        track = self.track_replacements
+        for index, group, params, grads in stepped:
+            tensors = self._group_tensors(index, group, params)
+            if track:
+                self._attach_counters(tensors)
+            beta1, beta2 = group["betas"]
+            IMPLEMENTATIONS[tensors.path](
+                tensors.params,
+                grads,
+                tensors,
+                beta1=beta1,
+                beta2=beta2,
+                beta3=group["beta3"],
+                lr=_get_value(group["lr"]),
+                weight_decay=group["weight_decay"],
+                eps=group["eps"],
+                k_dof=group["k_dof"],
+                track=track,
+            )
+            if track:
+                tensors.counted_steps += 1
+        return loss
+
+    # ------------------------------------------------------------------ replacement diagnostics
+    def _flush_counted(self, tensors: _GroupTensors) -> None:
+        """Move a cached group's count of tracked steps into the per-parameter element totals."""
+        if tensors.counted_steps:
+            for p, n in zip(tensors.params, tensors.numels):
+                self._counted[p] += tensors.counted_steps * n
+            tensors.counted_steps = 0
+
+    def _drop_cache(self) -> None:
+        for _, tensors in self._cache.values():
+            self._flush_counted(tensors)
+        self._cache.clear()
+
+    def _attach_counters(self, tensors: _GroupTensors) -> None:
+        if len(tensors.counters) == len(tensors.params):
+            return
+        for p in tensors.params:
+            if p not in self._counters:
+                self._counters[p] = torch.zeros((), dtype=torch.float64, device=p.device)
+                self._counted[p] = 0
+        tensors.counters = [self._counters[p] for p in tensors.params]
+
+    def replacement_counts(self, reset: bool = True) -> list[ReplacementCount]:
+        """Per parameter tensor: how many elements had ``v_max`` replaced by ``v_t`` since the last reset.
+
+        Syncs once per device.
+
+        :param reset: zero the counters afterwards
+        :return: one :class:`ReplacementCount` per parameter that was stepped while tracking
+        """
+        if not self.track_replacements and not self._counters:
+            raise RuntimeError("replacement tracking is off: set track_replacements=True on the optimizer")
+        for _, tensors in self._cache.values():
+            self._flush_counted(tensors)
+        group_of = {p: i for i, group in enumerate(self.param_groups) for p in group["params"]}
+        by_device: dict[torch.device, list[Tensor]] = {}
+        for p in self._counters:
+            by_device.setdefault(p.device, []).append(p)
+        counts: list[ReplacementCount] = []
+        for params in by_device.values():
+            values = torch.stack([self._counters[p] for p in params]).tolist()
+            for p, replaced in zip(params, values):
+                total = self._counted[p]
+                # counters hold (replaced - updated) until here: _count_replacements subtracts the kept ones
+                counts.append(ReplacementCount(p, group_of.get(p, -1), int(round(replaced)) + total, total))
+        if reset:
+            for p, counter in self._counters.items():
+                counter.zero_()
+                self._counted[p] = 0
+        return counts
+
+    def replacement_rate(self) -> float:
+        """Fraction of elements, over all parameters and steps since the previous call, whose ``v_max``
+        was replaced by ``v_t`` (that is, ``v_t >= beta3 * v_max_{t-1}``). Resets the counters.
+
+        :return: the fraction, or ``nan`` if no step was counted
+        """
+        counts = self.replacement_counts(reset=True)
+        total = sum(c.total for c in counts)
+        return sum(c.replaced for c in counts) / total if total else math.nan
+
+    def group_replacement_rates(self, reset: bool = True) -> list[float]:
+        """:meth:`replacement_rate` per param group (``nan`` for a group that was not stepped).
+
+        :param reset: zero the counters afterwards
+        """
+        replaced = [0] * len(self.param_groups)
+        total = [0] * len(self.param_groups)
+        for c in self.replacement_counts(reset=reset):
+            replaced[c.group_index] += c.replaced
+            total[c.group_index] += c.total
+        return [r / t if t else math.nan for r, t in zip(replaced, total)]
+
+
+def param_groups_hyperparameters(optimizer: Optimizer) -> list[dict[str, Any]]:
+    """The hyperparameters of each param group, without the parameters.
+
+    :param optimizer: any torch optimizer
+    """
+    return [{k: v for k, v in group.items() if k in _GROUP_KEYS} for group in optimizer.param_groups]
+
+
+def iter_damsgrad(optimizers: Iterable[Optimizer]) -> list[DAmsGrad]:
+    """The :class:`DAmsGrad` instances among ``optimizers``.
+
+    :param optimizers: any torch optimizers
+    """
+    return [opt for opt in optimizers if isinstance(opt, DAmsGrad)]

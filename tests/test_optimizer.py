@@ -1,0 +1,313 @@
+"""DAmsGrad against the paper's equations, torch.optim.Adam at its boundaries, and its own contract."""
+
+from __future__ import annotations
+
+import copy
+import io
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import PATHS, TORCH_PATHS
+from reference import ReferenceDAmsGrad
+
+from sb3_damsgrad import PRESETS, AmsGrad, DAmsGrad, PlainAdam, TAdam, TAmsGrad, TdAmsGrad, preset
+
+SHAPES = [(5, 3), (7,), (2, 3, 4), (1,)]
+
+
+def gradient_stream(shapes: list[tuple[int, ...]], steps: int, seed: int) -> list[list[np.ndarray]]:
+    """Non-stationary gradients: the scale jumps up, then down, and rare outliers appear."""
+    rng = np.random.default_rng(seed)
+    stream = []
+    for t in range(steps):
+        scale = 1.0 if t < steps // 3 else (20.0 if t < 2 * steps // 3 else 0.05)
+        grads = []
+        for shape in shapes:
+            g = rng.normal(0.0, scale, size=shape) + 0.3 * scale
+            outliers = rng.random(shape) < 0.03
+            g[outliers] *= 50.0
+            grads.append(g)
+        stream.append(grads)
+    return stream
+
+
+def set_grads(params: list[torch.Tensor], grads: list[np.ndarray]) -> None:
+    for p, g in zip(params, grads):
+        p.grad = torch.as_tensor(g, dtype=p.dtype)
+
+
+@pytest.mark.parametrize("k_dof", [math.inf, 1.0, 3.5])
+@pytest.mark.parametrize("weight_decay", [0.0, 0.05])
+def test_matches_reference_equations(path: str, k_dof: float, weight_decay: float) -> None:
+    init = [np.random.default_rng(i).normal(size=s) for i, s in enumerate(SHAPES)]
+    params = [torch.tensor(x, dtype=torch.float64) for x in init]
+    first, second = params[:2], params[2:]
+    group2 = dict(lr=3e-3, beta3=0.999, k_dof=2.0 if math.isinf(k_dof) else math.inf)
+    optimizer = DAmsGrad(
+        [dict(params=first), dict(params=second, **group2)],
+        lr=1e-2, betas=(0.8, 0.99), beta3=0.9999, eps=1e-6, weight_decay=weight_decay, k_dof=k_dof, **PATHS[path],
+    )  # fmt: skip
+    ref1 = ReferenceDAmsGrad(init[:2], 1e-2, (0.8, 0.99), 0.9999, 1e-6, weight_decay, k_dof)
+    ref2 = ReferenceDAmsGrad(init[2:], 3e-3, (0.8, 0.99), 0.999, 1e-6, weight_decay, group2["k_dof"])
+    for t, grads in enumerate(gradient_stream(SHAPES, 90, seed=1)):
+        if t == 45:  # SB3 changes group["lr"] between steps
+            optimizer.param_groups[0]["lr"] = ref1.lr = 4e-3
+        set_grads(params, grads)
+        optimizer.step()
+        ref1.step(grads[:2])
+        ref2.step(grads[2:])
+        if t % 30 == 29:
+            rates = optimizer.group_replacement_rates()
+            assert rates[0] == pytest.approx(ref1.replacement_rate(), abs=1e-12)
+            assert rates[1] == pytest.approx(ref2.replacement_rate(), abs=1e-12)
+    for p, expected in zip(params, ref1.params + ref2.params):
+        np.testing.assert_allclose(p.numpy(), expected, rtol=1e-9, atol=1e-12)
+    for p, m, v, v_max in zip(params, ref1.m + ref2.m, ref1.v + ref2.v, ref1.v_max + ref2.v_max):
+        state = optimizer.state[p]
+        np.testing.assert_allclose(state["exp_avg"].numpy(), m, rtol=1e-9, atol=1e-14)
+        np.testing.assert_allclose(state["exp_avg_sq"].numpy(), v, rtol=1e-9)
+        np.testing.assert_allclose(state["max_exp_avg_sq"].numpy(), v_max, rtol=1e-9)
+        assert state["step"].item() == 90
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bfloat16])
+@pytest.mark.parametrize(("beta3", "amsgrad"), [(0.999, False), (0.3, False), (0.0, False), (1.0, True)])
+def test_boundaries_reproduce_torch_adam(path: str, dtype: torch.dtype, beta3: float, amsgrad: bool) -> None:
+    """beta3 <= beta2 is Adam, beta3 = 1 is AMSGrad: the same numbers as torch on the same path."""
+    ours = [torch.randn(s, dtype=dtype) for s in SHAPES]
+    theirs = [p.clone() for p in ours]
+    kwargs = dict(lr=1e-2, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.01)
+    optimizer = DAmsGrad(ours, beta3=beta3, **kwargs, **PATHS[path])
+    adam = torch.optim.Adam(theirs, amsgrad=amsgrad, **kwargs, **TORCH_PATHS[path])
+    for grads in gradient_stream(SHAPES, 60, seed=2):
+        set_grads(ours, grads)
+        set_grads(theirs, grads)
+        optimizer.step()
+        adam.step()
+    # torch's fused AMSGrad kernel rounds v_max to bfloat16 before its denominator, plain Adam does
+    # not: there the two kernels differ by bfloat16 rounding; everywhere else the numbers are equal
+    tolerance = {} if path == "fused" and dtype == torch.bfloat16 and not amsgrad else dict(rtol=0, atol=0)
+    for a, b in zip(ours, theirs):
+        torch.testing.assert_close(a, b, **tolerance)
+        state, adam_state = optimizer.state[a], adam.state[b]
+        torch.testing.assert_close(state["exp_avg"], adam_state["exp_avg"], **tolerance)
+        expected_max = adam_state["max_exp_avg_sq"] if amsgrad else adam_state["exp_avg_sq"]
+        torch.testing.assert_close(state["max_exp_avg_sq"], expected_max, **tolerance)
+    if not amsgrad:  # at the Adam end v_t always replaces v_max
+        assert optimizer.replacement_rate() == 1.0
+
+
+def first_replacement_step(V: float, g2: float, beta2: float, beta3: float, horizon: int) -> int | None:
+    """The paper's eq. damsgrad_anal: the smallest t with beta3^t V <= beta2^t V + (1 - beta2^t) g^2."""
+    for t in range(1, horizon + 1):
+        if beta3**t * V <= beta2**t * V + (1 - beta2**t) * g2:
+            return t
+    return None
+
+
+@pytest.mark.parametrize(("beta3", "k_dof"), [(0.999, math.inf), (0.999, 1.0), (1.0, math.inf)])
+def test_first_replacement_after_a_drop_follows_the_analysis(path: str, beta3: float, k_dof: float) -> None:
+    beta2, big, small, warmup, horizon = 0.99, 3.0, 0.2, 2000, 6000
+    param = torch.zeros(4, dtype=torch.float64)
+    optimizer = DAmsGrad([param], lr=1e-3, betas=(0.9, beta2), beta3=beta3, k_dof=k_dof, **PATHS[path])
+    for _ in range(warmup):  # a constant gradient: v grows towards g^2 and replaces v_max every step
+        param.grad = torch.full_like(param, big)
+        optimizer.step()
+    assert optimizer.replacement_rate() == 1.0
+    V = optimizer.state[param]["max_exp_avg_sq"][0].item()
+    expected = first_replacement_step(V, small**2, beta2, beta3, horizon)
+    seen = None
+    for t in range(1, horizon + 1):
+        param.grad = torch.full_like(param, small)
+        optimizer.step()
+        rate = optimizer.replacement_rate()
+        if rate > 0:
+            seen = t
+            assert rate == 1.0
+            break
+    assert seen == expected
+    if beta3 == 1.0:
+        assert seen is None
+    else:
+        assert expected is not None and 100 < expected < horizon
+
+
+def train(optimizer: torch.optim.Optimizer, params: list[torch.Tensor], grads: list[list[np.ndarray]]) -> None:
+    for g in grads:
+        set_grads(params, g)
+        optimizer.step()
+
+
+@pytest.mark.parametrize("k_dof", [math.inf, 1.0])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+def test_save_and_resume_is_bit_exact(path: str, k_dof: float, dtype: torch.dtype) -> None:
+    stream = gradient_stream(SHAPES, 40, seed=3)
+    init = [torch.randn(s).to(dtype) for s in SHAPES]
+    straight = [p.clone() for p in init]
+    opt = DAmsGrad(straight, lr=1e-2, beta3=0.99, k_dof=k_dof, **PATHS[path])
+    train(opt, straight, stream)
+
+    first = [p.clone() for p in init]
+    opt1 = DAmsGrad(first, lr=1e-2, beta3=0.99, k_dof=k_dof, **PATHS[path])
+    train(opt1, first, stream[:25])
+    buffer = io.BytesIO()
+    torch.save({"params": first, "optimizer": opt1.state_dict()}, buffer)
+    buffer.seek(0)
+    saved = torch.load(buffer, weights_only=True)
+    resumed = [p.clone() for p in saved["params"]]
+    opt2 = DAmsGrad(resumed, lr=0.5, beta3=0.5, k_dof=7.0, **PATHS[path])  # hyperparameters come from the save
+    opt2.load_state_dict(saved["optimizer"])
+    assert opt2.param_groups[0]["beta3"] == 0.99 and opt2.param_groups[0]["k_dof"] == k_dof
+    train(opt2, resumed, stream[25:])
+    for a, b in zip(straight, resumed):
+        assert torch.equal(a, b)
+        for key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq", "t_weight", "step"):
+            assert torch.equal(opt.state[a][key], opt2.state[b][key])
+
+
+@pytest.mark.parametrize("amsgrad", [False, True])
+def test_loads_a_torch_adam_state_dict(path: str, amsgrad: bool) -> None:
+    stream = gradient_stream(SHAPES, 30, seed=4)
+    params = [torch.randn(s, dtype=torch.float64) for s in SHAPES]
+    adam = torch.optim.Adam(params, lr=1e-2, amsgrad=amsgrad, fused=True)
+    train(adam, params, stream[:20])
+    mirror = [p.clone() for p in params]
+    adam_mirror = torch.optim.Adam(mirror, lr=1e-2, amsgrad=True)
+    adam_mirror.load_state_dict(copy.deepcopy(adam.state_dict()))  # a state dict shares adam's tensors
+    adam_mirror.param_groups[0]["amsgrad"] = True  # torch's load takes the saved group's amsgrad
+
+    optimizer = DAmsGrad(params, lr=1.0, beta3=1.0, k_dof=math.inf, **PATHS[path])
+    optimizer.load_state_dict(adam.state_dict())
+    group = optimizer.param_groups[0]
+    assert group["lr"] == 1e-2 and group["beta3"] == 1.0 and group["k_dof"] == math.inf
+    assert "amsgrad" not in group
+    for p in params:
+        state, adam_state = optimizer.state[p], adam.state[p]
+        assert torch.equal(state["exp_avg"], adam_state["exp_avg"])
+        expected_max = adam_state["max_exp_avg_sq"] if amsgrad else adam_state["exp_avg_sq"]
+        assert torch.equal(state["max_exp_avg_sq"], expected_max)
+        assert state["step"].item() == 20
+    # with beta3 = 1 the continuation is AMSGrad from the same moments
+    if not amsgrad:
+        for p in mirror:
+            adam_mirror.state[p]["max_exp_avg_sq"] = adam_mirror.state[p]["exp_avg_sq"].clone()
+    train(optimizer, params, stream[20:])
+    train(adam_mirror, mirror, stream[20:])
+    for a, b in zip(params, mirror):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
+
+
+def test_default_path_is_fused_on_cpu_and_matches_the_others() -> None:
+    results = []
+    for kwargs in [{}, *PATHS.values()]:
+        params = [torch.ones(3, dtype=torch.float64)]
+        opt = DAmsGrad(params, lr=0.1, k_dof=1.0, **kwargs)
+        for g in gradient_stream([(3,)], 10, seed=5):
+            set_grads(params, g)
+            opt.step()
+        results.append(params[0])
+    assert next(iter(DAmsGrad([torch.zeros(1, requires_grad=True)])._cache.values()), None) is None
+    opt = DAmsGrad([torch.zeros(1, requires_grad=True)])
+    opt.param_groups[0]["params"][0].grad = torch.ones(1)
+    opt.step()
+    assert next(iter(opt._cache.values()))[1].path == "fused"
+    for r in results[1:]:
+        torch.testing.assert_close(r, results[0], rtol=1e-12, atol=1e-14)
+
+
+def test_parameters_without_grad_stay_and_closure_returns_loss(path: str) -> None:
+    moving, frozen = torch.ones(3, requires_grad=True), torch.ones(2, requires_grad=True)
+    optimizer = DAmsGrad([moving, frozen], lr=0.1, **PATHS[path])
+
+    def closure() -> torch.Tensor:
+        optimizer.zero_grad()
+        loss = (moving**2).sum()
+        loss.backward()
+        return loss
+
+    assert optimizer.step(closure).item() == pytest.approx(3.0)
+    assert torch.equal(frozen, torch.ones(2))
+    assert frozen not in optimizer.state or not optimizer.state[frozen]
+    assert (moving < 1).all()
+    counts = optimizer.replacement_counts()
+    assert [(c.replaced, c.total) for c in counts] == [(3, 3)]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        (dict(lr=-1e-3), "lr"),
+        (dict(eps=-1.0), "eps"),
+        (dict(betas=(1.0, 0.999)), "betas"),
+        (dict(betas=(0.9, -0.1)), "betas"),
+        (dict(betas=(0.9,)), "betas"),
+        (dict(beta3=1.5), "beta3"),
+        (dict(beta3=-0.1), "beta3"),
+        (dict(beta3=math.nan), "beta3"),
+        (dict(k_dof=0.0), "k_dof"),
+        (dict(k_dof=-1.0), "k_dof"),
+        (dict(k_dof=math.nan), "k_dof"),
+        (dict(weight_decay=-0.1), "weight_decay"),
+        (dict(lr=math.nan), "lr"),
+    ],
+)
+def test_bad_hyperparameters_raise_value_error_naming_them(kwargs: dict, name: str) -> None:
+    with pytest.raises(ValueError, match=name):
+        DAmsGrad([torch.zeros(2, requires_grad=True)], **kwargs)
+    with pytest.raises(ValueError, match=name):  # the same checks hold for a param group of its own
+        DAmsGrad(
+            [dict(params=[torch.zeros(1, requires_grad=True)]), dict(params=[torch.zeros(1, requires_grad=True)], **kwargs)]
+        )
+
+
+def test_sparse_gradient_fails_before_anything_changes(path: str) -> None:
+    dense, sparse = torch.ones(3, requires_grad=True), torch.ones(4, requires_grad=True)
+    optimizer = DAmsGrad([dict(params=[dense]), dict(params=[sparse])], lr=0.1, **PATHS[path])
+    dense.grad = torch.ones(3)
+    sparse.grad = torch.ones(4).to_sparse()
+    with pytest.raises(RuntimeError, match="sparse"):
+        optimizer.step()
+    assert torch.equal(dense, torch.ones(3)) and not optimizer.state
+
+
+def test_fused_refuses_what_the_kernel_cannot_take() -> None:
+    with pytest.raises(RuntimeError, match="fused"):
+        DAmsGrad([torch.zeros(2, dtype=torch.int64)], fused=True)
+    with pytest.raises(ValueError, match="foreach"):
+        DAmsGrad([torch.zeros(2, requires_grad=True)], foreach=True, fused=True)
+
+
+def test_presets_by_class_and_name() -> None:
+    expected = {
+        "adam": (PlainAdam, 0.999, math.inf),
+        "amsgrad": (AmsGrad, 1.0, math.inf),
+        "d-amsgrad": (DAmsGrad, 0.99999, math.inf),
+        "t-adam": (TAdam, 0.999, 1.0),
+        "t-amsgrad": (TAmsGrad, 1.0, 1.0),
+        "td-amsgrad": (TdAmsGrad, 0.99999, 1.0),
+    }
+    assert set(PRESETS) == set(expected)
+    for name, (cls, beta3, k_dof) in expected.items():
+        assert preset(name) is cls and preset(name.upper().replace("-", "_")) is cls
+        group = cls([torch.zeros(1, requires_grad=True)], lr=3e-4).param_groups[0]
+        assert (group["beta3"], group["k_dof"], group["lr"]) == (beta3, k_dof, 3e-4)
+    # "t-Adam is beta3 = beta2" holds whatever betas are given; explicit arguments win
+    assert TAdam([torch.zeros(1, requires_grad=True)], betas=(0.9, 0.99)).param_groups[0]["beta3"] == 0.99
+    assert TdAmsGrad([torch.zeros(1, requires_grad=True)], beta3=0.9, k_dof=2).param_groups[0]["k_dof"] == 2.0
+    with pytest.raises(ValueError, match="name"):
+        preset("sgd")
+
+
+def test_replacement_counting_can_be_switched_off() -> None:
+    p = torch.zeros(3, requires_grad=True)
+    optimizer = DAmsGrad([p], track_replacements=False)
+    p.grad = torch.ones(3)
+    optimizer.step()
+    with pytest.raises(RuntimeError, match="track_replacements"):
+        optimizer.replacement_rate()
+    optimizer.track_replacements = True
+    optimizer.step()
+    assert optimizer.replacement_rate() == 1.0
+    assert math.isnan(optimizer.replacement_rate())
