@@ -1,0 +1,167 @@
+"""SB3 callbacks: log d-AmsGrad's v_max replacement rate, and swap an agent's optimizers at start."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_damsgrad.agents import ENTROPY_OPTIMIZER, agent_optimizers, optimizer_label, swap_optimizer
+from sb3_damsgrad.optimizer import DAmsGrad
+from sb3_damsgrad.presets import preset
+
+__all__ = ["SwapOptimizerCallback", "VmaxReplacementCallback"]
+
+
+class VmaxReplacementCallback(BaseCallback):
+    """Record the v_max replacement rate of every :class:`DAmsGrad` the agent owns.
+
+    For each optimizer (policy, actor, critic, and the entropy-coefficient optimizer when it was
+    swapped) the SB3 logger gets, every ``log_freq`` environment steps:
+
+    - ``damsgrad/<name>_replacement_rate``: fraction of elements whose ``v_max`` was replaced by
+      ``v_t`` over the optimizer steps since the previous record;
+    - with ``diagnostics``: ``damsgrad/<name>_vmax_over_v`` and ``damsgrad/<name>_mean_update``
+      (see :func:`second_momentum_diagnostics`);
+    - with ``per_layer``: ``damsgrad/<name>/<parameter name>_replacement_rate``.
+
+    Counting stays on the parameters' device; the callback syncs once per record. Usable from an RL
+    Zoo YAML: ``callback: [sb3_damsgrad.VmaxReplacementCallback: {log_freq: 1000}]``.
+
+    :param log_freq: record every this many calls (environment steps summed over envs: ``n_envs`` per call)
+    :param per_layer: also record the rate of each parameter tensor
+    :param diagnostics: also record ``vmax_over_v`` and ``mean_update``
+    :param verbose: verbosity level: 1 prints the optimizers found when training starts
+    """
+
+    def __init__(self, log_freq: int = 1000, per_layer: bool = False, diagnostics: bool = True, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        if log_freq < 1:
+            raise ValueError(f"log_freq={log_freq} must be >= 1")
+        self.log_freq = log_freq
+        self.per_layer = per_layer
+        self.diagnostics = diagnostics
+        self.optimizers: dict[str, DAmsGrad] = {}
+        self._param_names: dict[int, str] = {}
+        self._last_record = 0
+
+    def _on_training_start(self) -> None:
+        self.optimizers = {
+            optimizer_label(name): opt for name, opt in agent_optimizers(self.model).items() if isinstance(opt, DAmsGrad)
+        }
+        for opt in self.optimizers.values():
+            opt.track_replacements = True
+            opt.replacement_counts(reset=True)  # start the window at this training run
+        self._param_names = {id(p): name for name, p in self.model.policy.named_parameters()}
+        if getattr(self.model, "log_ent_coef", None) is not None:
+            self._param_names[id(self.model.log_ent_coef)] = "log_ent_coef"
+        self._last_record = self.num_timesteps
+        if self.verbose >= 1:
+            print(f"VmaxReplacementCallback: tracking {sorted(self.optimizers) or 'no DAmsGrad optimizer'}")
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps - self._last_record >= self.log_freq:
+            self.record()
+        return True
+
+    def _on_training_end(self) -> None:
+        # the last window is recorded and dumped, so that short runs show it too
+        if self.num_timesteps > self._last_record:
+            self.record()
+            self.logger.dump(self.num_timesteps)
+
+    def record(self) -> None:
+        """Record the rates since the previous record into the logger (and reset the counters)."""
+        self._last_record = self.num_timesteps
+        for label, opt in self.optimizers.items():
+            counts = opt.replacement_counts(reset=True)
+            total = sum(c.total for c in counts)
+            if total == 0:
+                continue
+            self.logger.record(f"damsgrad/{label}_replacement_rate", sum(c.replaced for c in counts) / total)
+            if self.per_layer:
+                for c in counts:
+                    name = self._param_names.get(id(c.param), f"param{c.group_index}")
+                    self.logger.record(f"damsgrad/{label}/{name}_replacement_rate", c.rate)
+            if self.diagnostics:
+                for key, value in second_momentum_diagnostics(opt).items():
+                    self.logger.record(f"damsgrad/{label}_{key}", value)
+
+
+@torch.no_grad()
+def second_momentum_diagnostics(optimizer: DAmsGrad) -> dict[str, float]:
+    """Two cheap summaries of an optimizer's state, next to the replacement rate.
+
+    - ``vmax_over_v``: ``sum(v_max) / sum(v)`` over all elements: 1 at the Adam end; well above 1
+      when a stale maximum holds the step size down;
+    - ``mean_update``: mean ``|lr / (1 - beta1^t) * m / (sqrt(v_max / (1 - beta2^t)) + eps)|``, the
+      size of the last update per element.
+
+    :param optimizer: a :class:`DAmsGrad`
+    :return: both values (``nan`` before the first step)
+    """
+    v_sum = v_max_sum = update_sum = 0.0
+    count = 0
+    for group in optimizer.param_groups:
+        beta1, beta2 = group["betas"]
+        for p in group["params"]:
+            state = optimizer.state.get(p)
+            if not state or float(state["step"]) == 0:
+                continue
+            step = float(state["step"])
+            v_max = state["max_exp_avg_sq"].double()
+            v_sum += float(state["exp_avg_sq"].double().sum())
+            v_max_sum += float(v_max.sum())
+            denom = (v_max / (1 - beta2**step)).sqrt_().add_(group["eps"])
+            update_sum += float(state["exp_avg"].double().abs().div_(denom).sum()) * float(group["lr"]) / (1 - beta1**step)
+            count += p.numel()
+    if count == 0:
+        return {"vmax_over_v": math.nan, "mean_update": math.nan}
+    return {"vmax_over_v": v_max_sum / v_sum if v_sum > 0 else math.nan, "mean_update": update_sum / count}
+
+
+class SwapOptimizerCallback(BaseCallback):
+    """Put an agent's optimizers on another optimizer when training starts (see :func:`swap_optimizer`).
+
+    Its main use is the entropy-coefficient optimizer of SAC, TQC and CrossQ, which SB3 hard-codes
+    as torch Adam, also after ``Algo.load``: list this callback before
+    :class:`VmaxReplacementCallback` so the latter finds the swapped optimizer. From an RL Zoo YAML::
+
+        callback:
+          - sb3_damsgrad.SwapOptimizerCallback:
+              optimizer: td-amsgrad
+              only: [ent_coef_optimizer]
+          - sb3_damsgrad.VmaxReplacementCallback
+
+    An optimizer that already has the requested class is left alone, so a resumed run keeps its state.
+
+    :param optimizer: preset name (``td-amsgrad``, ``t-amsgrad``, ...) of the new optimizer
+    :param only: attribute paths to swap; default ``[ent_coef_optimizer]``
+    :param optimizer_kwargs: hyperparameters of the new optimizer
+    :param verbose: verbosity level: 1 prints what was swapped
+    """
+
+    def __init__(
+        self,
+        optimizer: str = "td-amsgrad",
+        only: list[str] | tuple[str, ...] = (ENTROPY_OPTIMIZER,),
+        optimizer_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        self.optimizer = optimizer
+        self.only = tuple(only)
+        self.optimizer_kwargs = dict(optimizer_kwargs or {})
+        self.swapped: list[str] = []
+
+    def _on_training_start(self) -> None:
+        cls = preset(self.optimizer)
+        todo = tuple(name for name, opt in agent_optimizers(self.model).items() if name in self.only and type(opt) is not cls)
+        self.swapped = swap_optimizer(self.model, cls, only=todo, **self.optimizer_kwargs) if todo else []
+        if self.verbose >= 1:
+            print(f"SwapOptimizerCallback: {self.swapped or 'nothing to swap'} -> {cls.__name__}")
+
+    def _on_step(self) -> bool:
+        return True

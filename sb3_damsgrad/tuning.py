@@ -1,0 +1,68 @@
+"""d-AmsGrad's ``beta3`` and ``k_dof`` in the search space of ``rl_zoo3 train -optimize``.
+
+rl_zoo3's samplers return a fresh ``policy_kwargs`` for every trial, which replaces the YAML's and
+with it the optimizer, so tuning would silently fall back to Adam. rl_zoo3 has no registry for
+samplers, but it imports every module named by ``--gym-packages`` before it starts; importing this
+module wraps each sampler so that it also samples ``beta3`` and ``k_dof`` and trains with
+:class:`~sb3_damsgrad.DAmsGrad`::
+
+    rl_zoo3 train --algo sac --env InvertedPendulumBulletEnv-v0 -conf hyperparams/sac.yml \
+        -optimize --n-trials 20 --gym-packages sb3_damsgrad.tuning
+
+The search: ``1 - beta3`` log-uniform in [1e-6, 1e-2] (trial parameter ``one_minus_beta3``) and
+``k_dof`` log-uniform in [0.1, 100] (t-Adam's momentum: the t-variants), on top of rl_zoo3's own
+space for the algorithm.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import optuna
+from rl_zoo3 import hyperparams_opt
+
+from sb3_damsgrad.optimizer import DAmsGrad
+from sb3_damsgrad.zoo import ON_POLICY_ALGOS
+
+__all__ = ["install", "sample_optimizer_params"]
+
+_Sampler = Callable[[optuna.Trial, int, int, dict[str, Any]], dict[str, Any]]
+
+
+def sample_optimizer_params(trial: optuna.Trial) -> dict[str, float]:
+    """Sample d-AmsGrad's own hyperparameters.
+
+    :param trial: the Optuna trial
+    :return: ``{"beta3": ..., "k_dof": ...}``
+    """
+    one_minus_beta3 = trial.suggest_float("one_minus_beta3", 1e-6, 1e-2, log=True)
+    k_dof = trial.suggest_float("k_dof", 0.1, 100.0, log=True)
+    return {"beta3": 1.0 - one_minus_beta3, "k_dof": k_dof}
+
+
+def _with_optimizer(sampler: _Sampler, on_policy: bool) -> _Sampler:
+    @functools.wraps(sampler)
+    def sample(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]) -> dict[str, Any]:
+        hyperparams = sampler(trial, n_actions, n_envs, additional_args)
+        optimizer_kwargs: dict[str, Any] = sample_optimizer_params(trial)
+        if on_policy:
+            optimizer_kwargs["eps"] = 1e-5  # what SB3's ActorCriticPolicy gives torch Adam
+        policy_kwargs = dict(hyperparams.get("policy_kwargs", {}))
+        policy_kwargs.update(optimizer_class=DAmsGrad, optimizer_kwargs=optimizer_kwargs)
+        return {**hyperparams, "policy_kwargs": policy_kwargs}
+
+    sample.damsgrad = True  # type: ignore[attr-defined]
+    return sample
+
+
+def install() -> None:
+    """Wrap every sampler of rl_zoo3 once (importing this module does it)."""
+    samplers = hyperparams_opt.HYPERPARAMS_SAMPLER
+    for algo, sampler in list(samplers.items()):
+        if algo != "ars" and not getattr(sampler, "damsgrad", False):
+            samplers[algo] = _with_optimizer(sampler, on_policy=algo in ON_POLICY_ALGOS)
+
+
+install()

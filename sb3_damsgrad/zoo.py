@@ -1,0 +1,169 @@
+"""RL Zoo hyperparameters that differ from rl_zoo3's tuned ones only in the optimizer.
+
+``hyperparams/<algo>.yml`` (td-AmsGrad) and ``hyperparams/variants/<variant>/<algo>.yml`` are
+written by :func:`write_hyperparams` from the YAMLs that ship with the installed rl_zoo3, so they
+cannot drift from them; ``python -m sb3_damsgrad.zoo`` writes them again.
+
+rl_zoo3 evaluates a YAML's ``policy_kwargs`` string inside its own module, where ``sb3_damsgrad``
+is not imported; the strings therefore reach the optimizer through the builtin
+``__import__('sb3_damsgrad')``, which works with ``rl_zoo3 train``, ``python -m rl_zoo3.train`` and
+any other ExperimentManager user without an extra flag.
+"""
+
+from __future__ import annotations
+
+import argparse
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from sb3_damsgrad.presets import PRESETS
+
+__all__ = [
+    "ALGOS",
+    "ENVS",
+    "TORCH_ADAM",
+    "VARIANTS",
+    "damsgrad_hyperparams",
+    "policy_kwargs_string",
+    "write_hyperparams",
+    "zoo_hyperparams",
+]
+
+#: the algorithms and PyBullet pendulum tasks ``hyperparams/`` covers
+ALGOS = ("ppo", "sac", "td3", "tqc")
+ENVS = ("InvertedPendulumBulletEnv-v0", "InvertedPendulumSwingupBulletEnv-v0", "InvertedDoublePendulumBulletEnv-v0")
+#: rl_zoo3 has no tuned entry for the balance task; the swing-up of the same robot stands in
+SOURCE_ENV = {"InvertedPendulumBulletEnv-v0": "InvertedPendulumSwingupBulletEnv-v0"}
+#: the variant name of SB3's own default, torch.optim.Adam
+TORCH_ADAM = "torch-adam"
+#: every variant a YAML set can be written for
+VARIANTS = (TORCH_ADAM, *PRESETS)
+#: algorithms whose entropy coefficient has its own, hard-coded Adam
+ENTROPY_ALGOS = ("sac", "tqc")
+#: on-policy algorithms, whose ActorCriticPolicy gives torch Adam eps=1e-5
+ON_POLICY_ALGOS = ("ppo", "a2c", "trpo", "ppo_lstm", "ppo_mask")
+DEFAULT_VARIANT = "td-amsgrad"
+DEFAULT_LOG_FREQ = 1000
+
+
+def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
+    """rl_zoo3's own tuned hyperparameters for ``algo`` on ``env_id`` (anchors resolved).
+
+    :param algo: rl_zoo3 algorithm name, e.g. ``"sac"``
+    :param env_id: environment id, e.g. ``"InvertedPendulumSwingupBulletEnv-v0"``
+    """
+    text = resources.files("rl_zoo3").joinpath("hyperparams", f"{algo}.yml").read_text()
+    table = yaml.load(text, Loader=yaml.UnsafeLoader)  # rl_zoo3 reads its files the same way
+    source = SOURCE_ENV.get(env_id, env_id)
+    if source not in table:
+        raise KeyError(f"rl_zoo3 has no {algo} hyperparameters for {source}")
+    return dict(table[source])
+
+
+def policy_kwargs_string(zoo_policy_kwargs: str | None, variant: str, on_policy: bool) -> str | None:
+    """The ``policy_kwargs`` string of a variant: rl_zoo3's, plus the optimizer.
+
+    :param zoo_policy_kwargs: rl_zoo3's string, e.g. ``"dict(net_arch=[400, 300])"``, or ``None``
+    :param variant: a name from :data:`VARIANTS`
+    :param on_policy: keep SB3's ``eps=1e-5``, which ActorCriticPolicy gives torch Adam only
+    """
+    if variant == TORCH_ADAM:
+        return zoo_policy_kwargs
+    inner = (zoo_policy_kwargs or "dict()").strip()
+    if not (inner.startswith("dict(") and inner.endswith(")")):
+        raise ValueError(f"cannot extend policy_kwargs={zoo_policy_kwargs!r}: expected 'dict(...)'")
+    extra = f"optimizer_class=__import__('sb3_damsgrad').{PRESETS[variant].__name__}"
+    if on_policy:
+        extra += ", optimizer_kwargs=dict(eps=1e-5)"
+    body = inner[len("dict(") : -1].strip()
+    return f"dict({body + ', ' if body else ''}{extra})"
+
+
+def damsgrad_hyperparams(
+    algo: str, env_id: str, variant: str = DEFAULT_VARIANT, log_freq: int = DEFAULT_LOG_FREQ
+) -> dict[str, Any]:
+    """rl_zoo3's hyperparameters with only the optimizer changed, and the replacement callback on.
+
+    For SAC and TQC the entropy-coefficient optimizer is swapped to the same variant by
+    :class:`~sb3_damsgrad.SwapOptimizerCallback`, so the whole agent uses one optimizer.
+
+    :param algo: rl_zoo3 algorithm name
+    :param env_id: environment id
+    :param variant: a name from :data:`VARIANTS`
+    :param log_freq: ``log_freq`` of :class:`~sb3_damsgrad.VmaxReplacementCallback`
+    """
+    if variant not in VARIANTS:
+        raise ValueError(f"Unknown variant={variant!r}; choose one of {list(VARIANTS)}")
+    params = zoo_hyperparams(algo, env_id)
+    kwargs = policy_kwargs_string(params.get("policy_kwargs"), variant, algo in ON_POLICY_ALGOS)
+    if kwargs is not None:
+        params["policy_kwargs"] = kwargs
+    if variant != TORCH_ADAM:
+        callbacks: list[Any] = []
+        if algo in ENTROPY_ALGOS:
+            callbacks.append({"sb3_damsgrad.SwapOptimizerCallback": {"optimizer": variant}})
+        callbacks.append({"sb3_damsgrad.VmaxReplacementCallback": {"log_freq": log_freq}})
+        params["callback"] = callbacks
+    return params
+
+
+def _yaml_text(algo: str, variant: str) -> str:
+    header = (
+        f"# {variant} for {algo.upper()}: rl_zoo3's tuned hyperparameters with only the optimizer changed.\n"
+        "# Written by `python -m sb3_damsgrad.zoo` (sb3_damsgrad/zoo.py); do not edit by hand.\n"
+    )
+    notes = "".join(f"# {env}: rl_zoo3 has no entry; {src}'s values are used.\n" for env, src in SOURCE_ENV.items())
+    table = {env: damsgrad_hyperparams(algo, env, variant) for env in ENVS}
+    return header + notes + "\n" + yaml.safe_dump(table, sort_keys=False, width=200)
+
+
+def write_hyperparams(directory: str | Path, variant: str = DEFAULT_VARIANT, algos: tuple[str, ...] = ALGOS) -> list[Path]:
+    """Write ``<directory>/<algo>.yml`` for a variant, all of :data:`ENVS` in each.
+
+    :param directory: output folder (created)
+    :param variant: a name from :data:`VARIANTS`
+    :param algos: the algorithms to write
+    :return: the written paths
+    """
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for algo in algos:
+        path = directory / f"{algo}.yml"
+        path.write_text(_yaml_text(algo, variant))
+        paths.append(path)
+    return paths
+
+
+def expected_files(root: str | Path = "hyperparams") -> dict[Path, str]:
+    """The content every committed YAML under ``root`` must have.
+
+    :param root: the ``hyperparams`` folder
+    """
+    root = Path(root)
+    files = {root / f"{algo}.yml": _yaml_text(algo, DEFAULT_VARIANT) for algo in ALGOS}
+    for variant in VARIANTS:
+        files.update({root / "variants" / variant / f"{algo}.yml": _yaml_text(algo, variant) for algo in ALGOS})
+    return files
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Write ``hyperparams/`` again from the installed rl_zoo3.
+
+    :param argv: command-line arguments (default ``sys.argv[1:]``)
+    """
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("root", nargs="?", default="hyperparams", help="the hyperparams folder")
+    args = parser.parse_args(argv)
+    for path, text in expected_files(args.root).items():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

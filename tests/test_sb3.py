@@ -1,0 +1,165 @@
+"""DAmsGrad inside every SB3 / sb3-contrib algorithm that owns an optimizer."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import pytest
+import torch
+from sb3_contrib import QRDQN, TQC, TRPO, CrossQ, MaskablePPO, RecurrentPPO
+from sb3_contrib.common.envs import InvalidActionEnvDiscrete
+from stable_baselines3 import A2C, DDPG, DQN, PPO, SAC, TD3
+from stable_baselines3.common.logger import configure
+
+from sb3_damsgrad import (
+    DAmsGrad,
+    SwapOptimizerCallback,
+    TdAmsGrad,
+    VmaxReplacementCallback,
+    agent_optimizers,
+    swap_optimizer,
+)
+
+OFF_POLICY = dict(learning_starts=32, batch_size=32, buffer_size=2_000, train_freq=8, gradient_steps=2)
+ALGORITHMS: dict[str, tuple[type, str, str, dict[str, Any]]] = {
+    "ppo": (PPO, "MlpPolicy", "Pendulum-v1", dict(n_steps=64, batch_size=32, n_epochs=2)),
+    "a2c": (A2C, "MlpPolicy", "Pendulum-v1", dict(n_steps=8)),
+    "trpo": (TRPO, "MlpPolicy", "Pendulum-v1", dict(n_steps=64, batch_size=32, n_critic_updates=2)),
+    "recurrent_ppo": (RecurrentPPO, "MlpLstmPolicy", "Pendulum-v1", dict(n_steps=64, batch_size=32, n_epochs=2)),
+    "maskable_ppo": (MaskablePPO, "MlpPolicy", "masked", dict(n_steps=64, batch_size=32, n_epochs=2)),
+    "sac": (SAC, "MlpPolicy", "Pendulum-v1", OFF_POLICY),
+    "td3": (TD3, "MlpPolicy", "Pendulum-v1", OFF_POLICY),
+    "ddpg": (DDPG, "MlpPolicy", "Pendulum-v1", OFF_POLICY),
+    "tqc": (TQC, "MlpPolicy", "Pendulum-v1", OFF_POLICY),
+    "crossq": (CrossQ, "MlpPolicy", "Pendulum-v1", OFF_POLICY),
+    "dqn": (DQN, "MlpPolicy", "CartPole-v1", dict(OFF_POLICY, target_update_interval=50)),
+    "qrdqn": (QRDQN, "MlpPolicy", "CartPole-v1", dict(OFF_POLICY, target_update_interval=50)),
+}
+ENTROPY = "ent_coef_optimizer"
+
+
+def make_model(name: str, **policy_kwargs: Any) -> Any:
+    cls, policy, env_id, kwargs = ALGORITHMS[name]
+    env: Any = InvalidActionEnvDiscrete(dim=20, n_invalid_actions=5) if env_id == "masked" else env_id
+    arch: Any = dict(n_lstm_layers=1, lstm_hidden_size=16) if name == "recurrent_ppo" else {}
+    return cls(policy, env, seed=0, device="cpu", policy_kwargs=dict(net_arch=[32, 32], **arch, **policy_kwargs), **kwargs)
+
+
+def assert_same_optimizer_state(a: torch.optim.Optimizer, b: torch.optim.Optimizer) -> None:
+    sa, sb = a.state_dict(), b.state_dict()
+    assert sa["state"].keys() == sb["state"].keys() and sa["state"]
+    for index, state in sa["state"].items():
+        assert state.keys() == sb["state"][index].keys()
+        for key, value in state.items():
+            assert torch.equal(value, sb["state"][index][key]), (index, key)
+    for ga, gb in zip(sa["param_groups"], sb["param_groups"]):
+        assert {k: v for k, v in ga.items() if k != "params"} == {k: v for k, v in gb.items() if k != "params"}
+
+
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_learn_save_load_continue(name: str, tmp_path: Path) -> None:
+    model = make_model(name, optimizer_class=TdAmsGrad, optimizer_kwargs=dict(beta3=0.999))
+    callbacks = [SwapOptimizerCallback("td-amsgrad", optimizer_kwargs=dict(beta3=0.999)), VmaxReplacementCallback(log_freq=32)]
+    model.learn(160, callback=callbacks)
+    optimizers = agent_optimizers(model)
+    assert optimizers and all(type(opt) is TdAmsGrad for opt in optimizers.values())
+    assert all(g["beta3"] == 0.999 and g["k_dof"] == 1.0 for opt in optimizers.values() for g in opt.param_groups)
+    assert (ENTROPY in optimizers) == (name in ("sac", "tqc", "crossq"))
+    assert set(callbacks[1].optimizers) == {name.removesuffix(".optimizer").removesuffix("_optimizer") for name in optimizers}
+
+    model.save(tmp_path / "agent")
+    loaded = type(model).load(tmp_path / "agent", env=model.get_env(), device="cpu")
+    reloaded = agent_optimizers(loaded)
+    assert reloaded.keys() == optimizers.keys()
+    for attribute, opt in optimizers.items():
+        # SB3 rebuilds the entropy optimizer as torch Adam; it still holds d-AmsGrad's state
+        expected = torch.optim.Adam if attribute == ENTROPY else TdAmsGrad
+        assert type(reloaded[attribute]) is expected
+        if attribute == ENTROPY:
+            assert reloaded[attribute].state_dict()["state"].keys() == opt.state_dict()["state"].keys()
+        else:
+            assert_same_optimizer_state(opt, reloaded[attribute])
+
+    steps = loaded.num_timesteps
+    fresh = [SwapOptimizerCallback("td-amsgrad", optimizer_kwargs=dict(beta3=0.999)), VmaxReplacementCallback(log_freq=32)]
+    loaded.learn(96, reset_num_timesteps=False, callback=fresh)
+    assert loaded.num_timesteps >= steps + 96
+    assert all(type(opt) is TdAmsGrad for opt in agent_optimizers(loaded).values())
+    for opt in agent_optimizers(loaded).values():
+        assert all(state["step"].item() > 0 for state in opt.state.values())
+
+
+def test_swap_on_entropy_keeps_state_of_a_resumed_run(tmp_path: Path) -> None:
+    """After Algo.load the entropy Adam holds d-AmsGrad's state: swapping back loses nothing."""
+    model = make_model("sac", optimizer_class=TdAmsGrad)
+    model.learn(96, callback=SwapOptimizerCallback())
+    before = model.ent_coef_optimizer.state_dict()
+    model.save(tmp_path / "sac")
+    loaded = SAC.load(tmp_path / "sac", env=model.get_env(), device="cpu")
+    callback = SwapOptimizerCallback()
+    loaded.learn(0, callback=callback, reset_num_timesteps=False)
+    assert callback.swapped == [ENTROPY] and type(loaded.ent_coef_optimizer) is TdAmsGrad
+    after = loaded.ent_coef_optimizer.state_dict()
+    for key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq", "t_weight", "step"):
+        assert torch.equal(before["state"][0][key], after["state"][0][key])
+
+
+def test_learning_rate_schedule_still_drives_lr() -> None:
+    model = PPO("MlpPolicy", "Pendulum-v1", n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu",
+                learning_rate=lambda remaining: 1e-3 * remaining, policy_kwargs=dict(optimizer_class=TdAmsGrad))  # fmt: skip
+    model.learn(192)
+    expected = model.lr_schedule(model._current_progress_remaining)
+    assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(expected)
+    assert expected < 1e-3
+
+
+def test_callback_keys_land_in_csv_with_rates_in_unit_interval(tmp_path: Path) -> None:
+    model = make_model("sac", optimizer_class=TdAmsGrad, optimizer_kwargs=dict(beta3=0.99))
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(256, log_interval=1, callback=[SwapOptimizerCallback(), VmaxReplacementCallback(log_freq=40, per_layer=True)])
+    table = pd.read_csv(tmp_path / "progress.csv")
+    columns = [c for c in table.columns if c.startswith("damsgrad/") and "replacement" in c]
+    for label in ("actor", "critic", "ent_coef"):
+        assert f"damsgrad/{label}_replacement_rate" in columns
+    assert any("/actor/" in c for c in columns)  # per layer
+    values = table[columns].to_numpy().ravel()
+    values = values[~pd.isna(values)]
+    assert len(values) > 0 and ((values >= 0) & (values <= 1)).all()
+    ratios = table["damsgrad/critic_vmax_over_v"].dropna()
+    assert len(ratios) and (ratios >= 1.0).all()
+
+
+def test_swap_an_adam_agent_keeps_its_moments(tmp_path: Path) -> None:
+    model = make_model("sac")  # SB3's default: torch Adam everywhere
+    model.learn(96)
+    model.save(tmp_path / "adam")
+    loaded = SAC.load(tmp_path / "adam", env=model.get_env(), device="cpu")
+    adam_states = {name: opt.state_dict() for name, opt in agent_optimizers(loaded).items()}
+    swapped = swap_optimizer(loaded, "td-amsgrad", beta3=0.9999)
+    assert sorted(swapped) == sorted(adam_states)
+    for name, opt in agent_optimizers(loaded).items():
+        assert type(opt) is TdAmsGrad and opt.param_groups[0]["beta3"] == 0.9999
+        assert opt.param_groups[0]["lr"] == adam_states[name]["param_groups"][0]["lr"]
+        for index, adam_state in adam_states[name]["state"].items():
+            state = opt.state_dict()["state"][index]
+            assert torch.equal(state["exp_avg"], adam_state["exp_avg"])
+            assert torch.equal(state["max_exp_avg_sq"], adam_state["exp_avg_sq"])
+            assert state["step"].item() == adam_state["step"].item()
+    loaded.learn(64, reset_num_timesteps=False)
+    loaded.save(tmp_path / "swapped")
+    again = SAC.load(tmp_path / "swapped", device="cpu")
+    assert type(again.actor.optimizer) is TdAmsGrad and type(again.critic.optimizer) is TdAmsGrad
+    assert again.actor.optimizer.param_groups[0]["beta3"] == 0.9999
+
+
+def test_swap_rejects_bad_hyperparameters_before_changing_the_agent() -> None:
+    model = make_model("ppo")
+    before = model.policy.optimizer
+    with pytest.raises(ValueError, match="beta3"):
+        swap_optimizer(model, DAmsGrad, beta3=2.0)
+    with pytest.raises(ValueError, match="name"):
+        swap_optimizer(model, "rmsprop")
+    assert model.policy.optimizer is before and not math.isnan(before.param_groups[0]["lr"])
