@@ -55,8 +55,9 @@ class VmaxReplacementCallback(BaseCallback):
             opt.track_replacements = True
             opt.replacement_counts(reset=True)  # start the window at this training run
         self._param_names = {id(p): name for name, p in self.model.policy.named_parameters()}
-        if getattr(self.model, "log_ent_coef", None) is not None:
-            self._param_names[id(self.model.log_ent_coef)] = "log_ent_coef"
+        log_ent_coef = getattr(self.model, "log_ent_coef", None)
+        if log_ent_coef is not None:
+            self._param_names[id(log_ent_coef)] = "log_ent_coef"
         self._last_record = self.num_timesteps
         if self.verbose >= 1:
             print(f"VmaxReplacementCallback: tracking {sorted(self.optimizers) or 'no DAmsGrad optimizer'}")

@@ -19,7 +19,7 @@ and picks the path.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -34,7 +34,7 @@ from torch.optim.optimizer import (
     _get_value,
 )
 
-__all__ = ["DAmsGrad", "ReplacementCount"]
+__all__ = ["IMPLEMENTATIONS", "DAmsGrad", "ReplacementCount", "validate_hyperparameters"]
 
 #: the hyperparameters each param group carries, beside ``params``
 _GROUP_KEYS = ("lr", "betas", "beta3", "eps", "weight_decay", "k_dof")
@@ -98,10 +98,14 @@ class ReplacementCount:
 
 
 @dataclass
-class _GroupTensors:
-    """The tensors of one param group that take part in a step, cached between steps."""
+class _Bucket:
+    """The tensors of one param group on one device and dtype that take part in a step.
+
+    Built once and cached between steps while the set of parameters with a gradient stays the same.
+    """
 
     path: str
+    indices: list[int]  # positions in the group's list of parameters with a gradient
     params: list[Tensor]
     exp_avgs: list[Tensor]
     exp_avg_sqs: list[Tensor]
@@ -109,62 +113,63 @@ class _GroupTensors:
     state_steps: list[Tensor]
     t_weights: list[Tensor]
     numels: list[int]
-    total_numel: int
     counters: list[Tensor] = field(default_factory=list)
     counted_steps: int = 0
 
 
+def _scalar(value: float, device: torch.device) -> float | Tensor:
+    """A scalar operand for ``torch._foreach_*`` ops.
+
+    CPU foreach ops loop over the tensors and wrap a Python number once per tensor; a 0-dim float64
+    tensor is wrapped once, and gives the same result in every floating dtype.
+    """
+    return torch.tensor(value, dtype=torch.float64) if device.type == "cpu" else value
+
+
 def _t_momentum_weights(
-    grads: list[Tensor],
-    exp_avgs: list[Tensor],
-    exp_avg_sqs: list[Tensor],
-    t_weights: list[Tensor],
-    numels: list[int],
-    *,
-    beta1: float,
-    eps: float,
-    k_dof: float,
-) -> tuple[list[Tensor], list[Tensor]]:
-    """Student-t weights of t-Adam for each tensor, with ``m`` and ``v`` of the previous step.
+    bucket: _Bucket, grads: list[Tensor], *, beta1: float, eps: float, k_dof: float
+) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
+    """Student-t weights of t-Adam for each tensor, from ``m`` and ``v`` of the previous step.
 
     ``w = (nu + d) / (nu + sum((g - m)^2 / (v + eps)))`` with ``d = numel`` and ``nu = k_dof * d``;
-    ``W <- beta1 * (W + w)`` is updated in place.
+    ``W <- beta1 * (W + w)`` is updated in place. One reduction per tensor, then the scalar algebra
+    of all tensors at once, on the device: no host sync.
 
-    :return: ``(1 - beta_w, W_old / W_new)`` per tensor, as 0-dim tensors on the parameters' device;
-        ``beta_w = W_old / (W_old + w)``
+    :return: ``(1 - beta_w, W_old / W_new)`` per tensor, ``beta_w = W_old / (W_old + w)``, as 0-dim
+        tensors in the parameters' dtype
     """
-    sq_dist = torch._foreach_sub(grads, exp_avgs)
-    torch._foreach_mul_(sq_dist, sq_dist)
-    torch._foreach_div_(sq_dist, torch._foreach_add(exp_avg_sqs, eps))
-    # the norm of non-negative entries with ord=1 is their sum: one reduction per tensor, no host sync
-    weights = list(torch._foreach_norm(sq_dist, 1))
-    del sq_dist
-    torch._foreach_add_(weights, [k_dof * d for d in numels])
-    torch._foreach_reciprocal_(weights)
-    torch._foreach_mul_(weights, [(k_dof + 1.0) * d for d in numels])
-    new_totals = torch._foreach_add(t_weights, weights)
-    one_minus_beta_w = torch._foreach_div(weights, new_totals)
-    torch._foreach_mul_(new_totals, beta1)
-    old_over_new = torch._foreach_div(t_weights, new_totals)
-    torch._foreach_copy_(t_weights, new_totals)
-    return list(one_minus_beta_w), list(old_over_new)
+    dtype = bucket.params[0].dtype
+    acc_dtype = torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
+    sq_dists = []
+    for g, m, v in zip(grads, bucket.exp_avgs, bucket.exp_avg_sqs):
+        if acc_dtype != dtype:
+            g, m, v = g.to(acc_dtype), m.to(acc_dtype), v.to(acc_dtype)
+        sq_dists.append(torch.sub(g, m).square_().div_(v.add(eps)).sum())
+    device = bucket.params[0].device
+    numels = torch.tensor(bucket.numels, dtype=acc_dtype, device=device)
+    weights = numels * (k_dof + 1.0) / (torch.stack(sq_dists) + numels * k_dof)
+    old_totals = torch.stack(bucket.t_weights).to(acc_dtype)
+    totals = old_totals + weights
+    one_minus_beta_w = (weights / totals).to(dtype)
+    new_totals = totals * beta1
+    old_over_new = (old_totals / new_totals).to(dtype)
+    torch._foreach_copy_(bucket.t_weights, new_totals.to(dtype).unbind())
+    return one_minus_beta_w.unbind(), old_over_new.unbind()
 
 
 def _count_replacements(counters: list[Tensor], exp_avg_sqs: list[Tensor], max_exp_avg_sqs: list[Tensor]) -> None:
-    """Subtract, per tensor, the number of elements whose ``v_max`` was *not* replaced by ``v``.
+    """Add, per tensor, the number of elements whose ``v_max`` was replaced by ``v``.
 
-    After ``v_max <- max(beta3 * v_max, v)`` an element was replaced exactly where ``v_max == v``;
-    the ord-0 norm of the difference counts the others in one reduction per tensor. The owner adds
-    the number of updated elements on the host, so a counter never needs a sync per step.
+    After ``v_max <- max(beta3 * v_max, v)`` an element was replaced exactly where ``v_max == v``.
+    The counters are int64 tensors on the parameters' device: nothing syncs until they are read.
     """
-    kept = torch._foreach_norm(torch._foreach_sub(max_exp_avg_sqs, exp_avg_sqs), 0, dtype=torch.float64)
-    torch._foreach_sub_(counters, kept)
+    for counter, v, v_max in zip(counters, exp_avg_sqs, max_exp_avg_sqs):
+        counter.add_(torch.count_nonzero(torch.eq(v_max, v)))
 
 
 def _single_tensor_damsgrad(
-    params: list[Tensor],
+    bucket: _Bucket,
     grads: list[Tensor],
-    tensors: _GroupTensors,
     *,
     beta1: float,
     beta2: float,
@@ -175,19 +180,19 @@ def _single_tensor_damsgrad(
     k_dof: float,
     track: bool,
 ) -> None:
-    for i, param in enumerate(params):
+    for i, param in enumerate(bucket.params):
         grad = grads[i]
-        exp_avg = tensors.exp_avgs[i]
-        exp_avg_sq = tensors.exp_avg_sqs[i]
-        max_exp_avg_sq = tensors.max_exp_avg_sqs[i]
-        step_t = tensors.state_steps[i]
+        exp_avg = bucket.exp_avgs[i]
+        exp_avg_sq = bucket.exp_avg_sqs[i]
+        max_exp_avg_sq = bucket.max_exp_avg_sqs[i]
+        step_t = bucket.state_steps[i]
         step_t += 1
         if weight_decay != 0:
             grad = grad.add(param, alpha=weight_decay)
         if math.isinf(k_dof):
             exp_avg.lerp_(grad, 1 - beta1)
         else:
-            t_weight = tensors.t_weights[i]
+            t_weight = bucket.t_weights[i]
             d = grad.numel()
             sq_dist = (grad - exp_avg).square_().div_(exp_avg_sq + eps).sum()
             w = ((k_dof + 1.0) * d / (k_dof * d + sq_dist)).to(t_weight.dtype)
@@ -199,7 +204,7 @@ def _single_tensor_damsgrad(
             max_exp_avg_sq.mul_(beta3)
         torch.maximum(max_exp_avg_sq, exp_avg_sq, out=max_exp_avg_sq)
         if track:
-            _count_replacements(tensors.counters[i : i + 1], [exp_avg_sq], [max_exp_avg_sq])
+            _count_replacements(bucket.counters[i : i + 1], [exp_avg_sq], [max_exp_avg_sq])
 
         step = _get_value(step_t)
         step_size = lr / (1 - beta1**step)
@@ -208,58 +213,17 @@ def _single_tensor_damsgrad(
         param.addcdiv_(exp_avg, denom, value=-step_size)
 
 
-def _multi_tensor_damsgrad(
-    params: list[Tensor],
-    grads: list[Tensor],
-    tensors: _GroupTensors,
-    *,
-    beta1: float,
-    beta2: float,
-    beta3: float,
-    lr: float,
-    weight_decay: float,
-    eps: float,
-    k_dof: float,
-    track: bool,
-) -> None:
-    steps = tensors.state_steps
+def _increment_steps(steps: list[Tensor]) -> None:
     if steps[0].is_cpu:
         # a CPU tensor scalar takes the fast overload instead of wrapping 1 once per tensor
         torch._foreach_add_(steps, torch.tensor(1.0), alpha=1.0)
     else:
         torch._foreach_add_(steps, 1)
-    if weight_decay != 0:
-        grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
-    if math.isinf(k_dof):
-        torch._foreach_lerp_(tensors.exp_avgs, grads, 1 - beta1)
-    else:
-        one_minus_beta_w, _ = _t_momentum_weights(
-            grads, tensors.exp_avgs, tensors.exp_avg_sqs, tensors.t_weights, tensors.numels,
-            beta1=beta1, eps=eps, k_dof=k_dof,
-        )  # fmt: skip
-        torch._foreach_lerp_(tensors.exp_avgs, grads, one_minus_beta_w)
-    torch._foreach_mul_(tensors.exp_avg_sqs, beta2)
-    torch._foreach_addcmul_(tensors.exp_avg_sqs, grads, grads, 1 - beta2)
-    del grads
-    if beta3 != 1.0:
-        torch._foreach_mul_(tensors.max_exp_avg_sqs, beta3)
-    torch._foreach_maximum_(tensors.max_exp_avg_sqs, tensors.exp_avg_sqs)
-    if track:
-        _count_replacements(tensors.counters, tensors.exp_avg_sqs, tensors.max_exp_avg_sqs)
-
-    step_values = [_get_value(step) for step in steps]
-    step_sizes = [-lr / (1 - beta1**step) for step in step_values]
-    bias_correction2_sqrt = [(1 - beta2**step) ** 0.5 for step in step_values]
-    denom = torch._foreach_sqrt(tensors.max_exp_avg_sqs)
-    torch._foreach_div_(denom, bias_correction2_sqrt)
-    torch._foreach_add_(denom, eps)
-    torch._foreach_addcdiv_(params, tensors.exp_avgs, denom, step_sizes)
 
 
-def _fused_damsgrad(
-    params: list[Tensor],
+def _multi_tensor_damsgrad(
+    bucket: _Bucket,
     grads: list[Tensor],
-    tensors: _GroupTensors,
     *,
     beta1: float,
     beta2: float,
@@ -270,30 +234,69 @@ def _fused_damsgrad(
     k_dof: float,
     track: bool,
 ) -> None:
+    params = bucket.params
+    _increment_steps(bucket.state_steps)
+    if weight_decay != 0:
+        grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
+    if math.isinf(k_dof):
+        torch._foreach_lerp_(bucket.exp_avgs, grads, 1 - beta1)
+    else:
+        one_minus_beta_w, _ = _t_momentum_weights(bucket, grads, beta1=beta1, eps=eps, k_dof=k_dof)
+        torch._foreach_lerp_(bucket.exp_avgs, grads, one_minus_beta_w)
+    torch._foreach_mul_(bucket.exp_avg_sqs, beta2)
+    torch._foreach_addcmul_(bucket.exp_avg_sqs, grads, grads, 1 - beta2)
+    del grads
+    if beta3 != 1.0:
+        torch._foreach_mul_(bucket.max_exp_avg_sqs, _scalar(beta3, params[0].device))
+    torch._foreach_maximum_(bucket.max_exp_avg_sqs, bucket.exp_avg_sqs)
+    if track:
+        _count_replacements(bucket.counters, bucket.exp_avg_sqs, bucket.max_exp_avg_sqs)
+
+    step_values = [_get_value(step) for step in bucket.state_steps]
+    step_sizes = [-lr / (1 - beta1**step) for step in step_values]
+    bias_correction2_sqrt = [(1 - beta2**step) ** 0.5 for step in step_values]
+    denom = torch._foreach_sqrt(bucket.max_exp_avg_sqs)
+    torch._foreach_div_(denom, bias_correction2_sqrt)
+    torch._foreach_add_(denom, eps)
+    torch._foreach_addcdiv_(params, bucket.exp_avgs, denom, step_sizes)
+
+
+def _fused_damsgrad(
+    bucket: _Bucket,
+    grads: list[Tensor],
+    *,
+    beta1: float,
+    beta2: float,
+    beta3: float,
+    lr: float,
+    weight_decay: float,
+    eps: float,
+    k_dof: float,
+    track: bool,
+) -> None:
+    params = bucket.params
+    device = params[0].device
     # torch's fused AMSGrad kernel computes max(v_max, v): scaling v_max by beta3 first makes it d-AmsGrad.
     if beta3 != 1.0:
-        torch._foreach_mul_(tensors.max_exp_avg_sqs, beta3)
+        torch._foreach_mul_(bucket.max_exp_avg_sqs, _scalar(beta3, device))
     if not math.isinf(k_dof) and beta1 != 0.0:
         decayed_grads = grads if weight_decay == 0 else list(torch._foreach_add(grads, params, alpha=weight_decay))
-        _, old_over_new = _t_momentum_weights(
-            decayed_grads, tensors.exp_avgs, tensors.exp_avg_sqs, tensors.t_weights, tensors.numels,
-            beta1=beta1, eps=eps, k_dof=k_dof,
-        )  # fmt: skip
+        _, old_over_new = _t_momentum_weights(bucket, decayed_grads, beta1=beta1, eps=eps, k_dof=k_dof)
         # The kernel applies m <- beta1 * m + (1 - beta1) * g. Moving m to
         # m' = (beta_w / beta1) * m + (1 - beta_w / beta1) * g beforehand makes that
-        # beta_w * m + (1 - beta_w) * g, and beta_w / beta1 = W_old / W_new.
-        torch._foreach_neg_(old_over_new)
-        torch._foreach_add_(old_over_new, 1.0)
-        torch._foreach_lerp_(tensors.exp_avgs, decayed_grads, old_over_new)
+        # beta_w * m + (1 - beta_w) * g; beta_w / beta1 = W_old / W_new.
+        pre_weights = torch._foreach_neg(old_over_new)
+        torch._foreach_add_(pre_weights, 1.0)
+        torch._foreach_lerp_(bucket.exp_avgs, decayed_grads, pre_weights)
         del decayed_grads
-    torch._foreach_add_(tensors.state_steps, 1)
+    _increment_steps(bucket.state_steps)
     torch._fused_adam_(
         params,
         grads,
-        tensors.exp_avgs,
-        tensors.exp_avg_sqs,
-        tensors.max_exp_avg_sqs,
-        tensors.state_steps,
+        bucket.exp_avgs,
+        bucket.exp_avg_sqs,
+        bucket.max_exp_avg_sqs,
+        bucket.state_steps,
         amsgrad=True,
         lr=lr,
         beta1=beta1,
@@ -303,7 +306,7 @@ def _fused_damsgrad(
         maximize=False,
     )
     if track:
-        _count_replacements(tensors.counters, tensors.exp_avg_sqs, tensors.max_exp_avg_sqs)
+        _count_replacements(bucket.counters, bucket.exp_avg_sqs, bucket.max_exp_avg_sqs)
 
 
 _StepFunction = Callable[..., None]
@@ -332,12 +335,15 @@ class DAmsGrad(Optimizer):
     :param weight_decay: L2 penalty added to the gradient (as ``torch.optim.Adam``'s ``weight_decay``)
     :param k_dof: degrees of freedom per element of t-Adam's Student-t momentum; ``math.inf`` gives
         the usual exponential moving average
-    :param foreach: ``True`` forces the multi-tensor path, ``False`` rules it out; ``None`` lets the
-        optimizer pick
+    :param foreach: ``True`` forces the multi-tensor path, ``False`` the per-tensor loop (as in
+        torch); ``None`` lets the optimizer pick
     :param fused: ``True`` forces the path on torch's fused Adam kernel, ``False`` rules it out;
-        ``None`` lets the optimizer pick (fused wherever the kernel takes every parameter)
-    :param track_replacements: count how often ``v_max`` is replaced by ``v_t`` (read with
-        :meth:`replacement_rate`); the counters stay on the parameters' device
+        ``None`` with ``foreach=None`` picks it wherever the kernel takes the parameters (real
+        floating point tensors on CPU, CUDA and the other devices torch's kernel supports), else foreach
+    :param track_replacements: count how often ``v_max`` is replaced by ``v_t``, for
+        :meth:`replacement_rate`; also settable later as the attribute of that name (the SB3
+        callback :class:`~sb3_damsgrad.VmaxReplacementCallback` turns it on). Off by default because
+        counting reads ``v`` and ``v_max`` once more per step; the counters stay on the device.
     """
 
     def __init__(
@@ -352,7 +358,7 @@ class DAmsGrad(Optimizer):
         *,
         foreach: bool | None = None,
         fused: bool | None = None,
-        track_replacements: bool = True,
+        track_replacements: bool = False,
     ) -> None:
         if foreach and fused:
             raise ValueError("foreach=True and fused=True cannot be set together")
@@ -368,7 +374,7 @@ class DAmsGrad(Optimizer):
         )
         validate_hyperparameters(defaults)
         self.track_replacements = track_replacements
-        self._cache: dict[int, tuple[tuple[int, ...], _GroupTensors]] = {}
+        self._cache: dict[int, tuple[tuple[int, ...], list[_Bucket]]] = {}
         self._counters: dict[Tensor, Tensor] = {}
         self._counted: dict[Tensor, int] = {}
         super().__init__(params, defaults)
@@ -402,7 +408,7 @@ class DAmsGrad(Optimizer):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
-        self.__dict__.setdefault("track_replacements", True)
+        self.__dict__.setdefault("track_replacements", False)
         self._cache = {}
         self._counters = {}
         self._counted = {}
@@ -424,14 +430,31 @@ class DAmsGrad(Optimizer):
         native = all(type(p) in (Tensor, torch.nn.Parameter) for p in params)
         return "foreach" if foreach or native else "single_tensor"
 
+    def implementation(self, group_index: int = 0) -> str:
+        """The path a param group steps with: ``"fused"``, ``"foreach"`` or ``"single_tensor"``.
+
+        :param group_index: index of the param group
+        """
+        group = self.param_groups[group_index]
+        return self._path(group, group["params"])
+
     # ------------------------------------------------------------------ state
-    def _group_tensors(self, index: int, group: dict[str, Any], params: list[Tensor]) -> _GroupTensors:
+    def _buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[_Bucket]:
+        """The group's parameters with a gradient, by device and dtype, with their state (cached)."""
         key = tuple(id(p) for p in params)
         cached = self._cache.get(index)
         if cached is not None:
             if cached[0] == key:
                 return cached[1]
             self._flush_counted(cached[1])
+        by_kind: dict[tuple[torch.device, torch.dtype], list[int]] = {}
+        for i, p in enumerate(params):
+            by_kind.setdefault((p.device, p.dtype), []).append(i)
+        buckets = [self._new_bucket(group, [params[i] for i in indices], indices) for indices in by_kind.values()]
+        self._cache[index] = (key, buckets)
+        return buckets
+
+    def _new_bucket(self, group: dict[str, Any], params: list[Tensor], indices: list[int]) -> _Bucket:
         path = self._path(group, params)
         fused = path == "fused"
         if fused:
@@ -439,6 +462,8 @@ class DAmsGrad(Optimizer):
                 self._check_fused(p)
         beta1 = group["betas"][0]
         step_dtype = _get_scalar_dtype(is_fused=fused)
+        # torch's fused kernel reads `step` on the parameter's device; the other paths read it on the host
+        step_device = params[0].device if fused else torch.device("cpu")
         for p in params:
             state = self.state[p]
             if len(state) == 0:
@@ -446,13 +471,12 @@ class DAmsGrad(Optimizer):
                 state["step"] = torch.zeros((), dtype=step_dtype)
                 state["exp_avg"], state["exp_avg_sq"], state["max_exp_avg_sq"] = zeros
                 state["t_weight"] = torch.tensor(beta1 / (1 - beta1), dtype=p.dtype, device=p.device)
-            # torch's fused kernel reads `step` on the parameter's device; the other paths read it on the host
-            step_device = p.device if fused else torch.device("cpu")
             if state["step"].device != step_device or state["step"].dtype != step_dtype:
                 state["step"] = state["step"].to(device=step_device, dtype=step_dtype)
         states = [self.state[p] for p in params]
-        tensors = _GroupTensors(
+        return _Bucket(
             path=path,
+            indices=indices,
             params=params,
             exp_avgs=[s["exp_avg"] for s in states],
             exp_avg_sqs=[s["exp_avg_sq"] for s in states],
@@ -460,10 +484,7 @@ class DAmsGrad(Optimizer):
             state_steps=[s["step"] for s in states],
             t_weights=[s["t_weight"] for s in states],
             numels=[p.numel() for p in params],
-            total_numel=sum(p.numel() for p in params),
         )
-        self._cache[index] = (key, tensors)
-        return tensors
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         """Load a DAmsGrad or :class:`torch.optim.Adam` state dict.
@@ -530,14 +551,9 @@ class DAmsGrad(Optimizer):
 
         track = self.track_replacements
         for index, group, params, grads in stepped:
-            tensors = self._group_tensors(index, group, params)
-            if track:
-                self._attach_counters(tensors)
+            buckets = self._buckets(index, group, params)
             beta1, beta2 = group["betas"]
-            IMPLEMENTATIONS[tensors.path](
-                tensors.params,
-                grads,
-                tensors,
+            hyperparameters = dict(
                 beta1=beta1,
                 beta2=beta2,
                 beta3=group["beta3"],
@@ -547,31 +563,38 @@ class DAmsGrad(Optimizer):
                 k_dof=group["k_dof"],
                 track=track,
             )
-            if track:
-                tensors.counted_steps += 1
+            for bucket in buckets:
+                if track:
+                    self._attach_counters(bucket)
+                    bucket.counted_steps += 1
+                bucket_grads = grads if len(buckets) == 1 else [grads[i] for i in bucket.indices]
+                IMPLEMENTATIONS[bucket.path](bucket, bucket_grads, **hyperparameters)
         return loss
 
     # ------------------------------------------------------------------ replacement diagnostics
-    def _flush_counted(self, tensors: _GroupTensors) -> None:
-        """Move a cached group's count of tracked steps into the per-parameter element totals."""
-        if tensors.counted_steps:
-            for p, n in zip(tensors.params, tensors.numels):
-                self._counted[p] += tensors.counted_steps * n
-            tensors.counted_steps = 0
+    def _flush_counted(self, buckets: list[_Bucket]) -> None:
+        """Move the count of tracked steps of cached buckets into the per-parameter element totals."""
+        for bucket in buckets:
+            for p, n in zip(bucket.params, bucket.numels):
+                self._counted[p] += bucket.counted_steps * n
+            bucket.counted_steps = 0
 
     def _drop_cache(self) -> None:
-        for _, tensors in self._cache.values():
-            self._flush_counted(tensors)
+        self._flush_all_counted()
         self._cache.clear()
 
-    def _attach_counters(self, tensors: _GroupTensors) -> None:
-        if len(tensors.counters) == len(tensors.params):
+    def _flush_all_counted(self) -> None:
+        for _, buckets in self._cache.values():
+            self._flush_counted(buckets)
+
+    def _attach_counters(self, bucket: _Bucket) -> None:
+        if len(bucket.counters) == len(bucket.params):
             return
-        for p in tensors.params:
+        for p in bucket.params:
             if p not in self._counters:
-                self._counters[p] = torch.zeros((), dtype=torch.float64, device=p.device)
+                self._counters[p] = torch.zeros((), dtype=torch.int64, device=p.device)
                 self._counted[p] = 0
-        tensors.counters = [self._counters[p] for p in tensors.params]
+        bucket.counters = [self._counters[p] for p in bucket.params]
 
     def replacement_counts(self, reset: bool = True) -> list[ReplacementCount]:
         """Per parameter tensor: how many elements had ``v_max`` replaced by ``v_t`` since the last reset.
@@ -583,8 +606,7 @@ class DAmsGrad(Optimizer):
         """
         if not self.track_replacements and not self._counters:
             raise RuntimeError("replacement tracking is off: set track_replacements=True on the optimizer")
-        for _, tensors in self._cache.values():
-            self._flush_counted(tensors)
+        self._flush_all_counted()
         group_of = {p: i for i, group in enumerate(self.param_groups) for p in group["params"]}
         by_device: dict[torch.device, list[Tensor]] = {}
         for p in self._counters:
@@ -593,9 +615,7 @@ class DAmsGrad(Optimizer):
         for params in by_device.values():
             values = torch.stack([self._counters[p] for p in params]).tolist()
             for p, replaced in zip(params, values):
-                total = self._counted[p]
-                # counters hold (replaced - updated) until here: _count_replacements subtracts the kept ones
-                counts.append(ReplacementCount(p, group_of.get(p, -1), int(round(replaced)) + total, total))
+                counts.append(ReplacementCount(p, group_of.get(p, -1), replaced, self._counted[p]))
         if reset:
             for p, counter in self._counters.items():
                 counter.zero_()
@@ -623,19 +643,3 @@ class DAmsGrad(Optimizer):
             replaced[c.group_index] += c.replaced
             total[c.group_index] += c.total
         return [r / t if t else math.nan for r, t in zip(replaced, total)]
-
-
-def param_groups_hyperparameters(optimizer: Optimizer) -> list[dict[str, Any]]:
-    """The hyperparameters of each param group, without the parameters.
-
-    :param optimizer: any torch optimizer
-    """
-    return [{k: v for k, v in group.items() if k in _GROUP_KEYS} for group in optimizer.param_groups]
-
-
-def iter_damsgrad(optimizers: Iterable[Optimizer]) -> list[DAmsGrad]:
-    """The :class:`DAmsGrad` instances among ``optimizers``.
-
-    :param optimizers: any torch optimizers
-    """
-    return [opt for opt in optimizers if isinstance(opt, DAmsGrad)]

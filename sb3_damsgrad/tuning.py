@@ -59,7 +59,7 @@ def _with_optimizer(sampler: _Sampler, on_policy: bool) -> _Sampler:
 
 def install() -> None:
     """Wrap every sampler of rl_zoo3 once (importing this module does it)."""
-    samplers = hyperparams_opt.HYPERPARAMS_SAMPLER
+    samplers: dict[str, _Sampler] = hyperparams_opt.HYPERPARAMS_SAMPLER  # type: ignore[assignment]
     for algo, sampler in list(samplers.items()):
         if algo != "ars" and not getattr(sampler, "damsgrad", False):
             samplers[algo] = _with_optimizer(sampler, on_policy=algo in ON_POLICY_ALGOS)

@@ -48,6 +48,7 @@ def test_matches_reference_equations(path: str, k_dof: float, weight_decay: floa
     optimizer = DAmsGrad(
         [dict(params=first), dict(params=second, **group2)],
         lr=1e-2, betas=(0.8, 0.99), beta3=0.9999, eps=1e-6, weight_decay=weight_decay, k_dof=k_dof, **PATHS[path],
+        track_replacements=True,
     )  # fmt: skip
     ref1 = ReferenceDAmsGrad(init[:2], 1e-2, (0.8, 0.99), 0.9999, 1e-6, weight_decay, k_dof)
     ref2 = ReferenceDAmsGrad(init[2:], 3e-3, (0.8, 0.99), 0.999, 1e-6, weight_decay, group2["k_dof"])
@@ -79,7 +80,7 @@ def test_boundaries_reproduce_torch_adam(path: str, dtype: torch.dtype, beta3: f
     ours = [torch.randn(s, dtype=dtype) for s in SHAPES]
     theirs = [p.clone() for p in ours]
     kwargs = dict(lr=1e-2, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.01)
-    optimizer = DAmsGrad(ours, beta3=beta3, **kwargs, **PATHS[path])
+    optimizer = DAmsGrad(ours, beta3=beta3, **kwargs, **PATHS[path], track_replacements=True)
     adam = torch.optim.Adam(theirs, amsgrad=amsgrad, **kwargs, **TORCH_PATHS[path])
     for grads in gradient_stream(SHAPES, 60, seed=2):
         set_grads(ours, grads)
@@ -111,7 +112,9 @@ def first_replacement_step(V: float, g2: float, beta2: float, beta3: float, hori
 def test_first_replacement_after_a_drop_follows_the_analysis(path: str, beta3: float, k_dof: float) -> None:
     beta2, big, small, warmup, horizon = 0.99, 3.0, 0.2, 2000, 6000
     param = torch.zeros(4, dtype=torch.float64)
-    optimizer = DAmsGrad([param], lr=1e-3, betas=(0.9, beta2), beta3=beta3, k_dof=k_dof, **PATHS[path])
+    optimizer = DAmsGrad(
+        [param], lr=1e-3, betas=(0.9, beta2), beta3=beta3, k_dof=k_dof, **PATHS[path], track_replacements=True
+    )
     for _ in range(warmup):  # a constant gradient: v grows towards g^2 and replaces v_max every step
         param.grad = torch.full_like(param, big)
         optimizer.step()
@@ -208,18 +211,16 @@ def test_default_path_is_fused_on_cpu_and_matches_the_others() -> None:
             set_grads(params, g)
             opt.step()
         results.append(params[0])
-    assert next(iter(DAmsGrad([torch.zeros(1, requires_grad=True)])._cache.values()), None) is None
-    opt = DAmsGrad([torch.zeros(1, requires_grad=True)])
-    opt.param_groups[0]["params"][0].grad = torch.ones(1)
-    opt.step()
-    assert next(iter(opt._cache.values()))[1].path == "fused"
+    assert DAmsGrad([torch.zeros(1, requires_grad=True)]).implementation() == "fused"
+    assert DAmsGrad([torch.zeros(1, requires_grad=True)], fused=False).implementation() == "foreach"
+    assert DAmsGrad([torch.zeros(1, requires_grad=True)], foreach=False).implementation() == "single_tensor"
     for r in results[1:]:
         torch.testing.assert_close(r, results[0], rtol=1e-12, atol=1e-14)
 
 
 def test_parameters_without_grad_stay_and_closure_returns_loss(path: str) -> None:
     moving, frozen = torch.ones(3, requires_grad=True), torch.ones(2, requires_grad=True)
-    optimizer = DAmsGrad([moving, frozen], lr=0.1, **PATHS[path])
+    optimizer = DAmsGrad([moving, frozen], lr=0.1, **PATHS[path], track_replacements=True)
 
     def closure() -> torch.Tensor:
         optimizer.zero_grad()
@@ -300,14 +301,31 @@ def test_presets_by_class_and_name() -> None:
         preset("sgd")
 
 
-def test_replacement_counting_can_be_switched_off() -> None:
+def test_replacement_counting_is_off_until_switched_on() -> None:
     p = torch.zeros(3, requires_grad=True)
-    optimizer = DAmsGrad([p], track_replacements=False)
+    optimizer = DAmsGrad([p])
     p.grad = torch.ones(3)
     optimizer.step()
     with pytest.raises(RuntimeError, match="track_replacements"):
         optimizer.replacement_rate()
     optimizer.track_replacements = True
     optimizer.step()
-    assert optimizer.replacement_rate() == 1.0
+    assert optimizer.replacement_rate() == 1.0  # only the tracked step counts
     assert math.isnan(optimizer.replacement_rate())
+
+
+def test_mixed_devices_and_dtypes_in_one_group(path: str) -> None:
+    """A group holding float32 and float64 tensors is split by dtype, as torch's own Adam does."""
+    params = [torch.ones(3, dtype=torch.float32), torch.ones(2, dtype=torch.float64)]
+    twins = [p.clone() for p in params]
+    optimizer = DAmsGrad(params, lr=0.1, beta3=0.99, k_dof=1.0, **PATHS[path], track_replacements=True)
+    singles = [DAmsGrad([t], lr=0.1, beta3=0.99, k_dof=1.0, **PATHS[path]) for t in twins]
+    for grads in gradient_stream([(3,), (2,)], 20, seed=6):
+        set_grads(params, grads)
+        set_grads(twins, grads)
+        optimizer.step()
+        for opt in singles:
+            opt.step()
+    for a, b in zip(params, twins):
+        assert torch.equal(a, b)
+    assert [c.total for c in optimizer.replacement_counts()] == [60, 40]

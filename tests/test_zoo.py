@@ -1,0 +1,118 @@
+"""The RL Zoo YAMLs in hyperparams/: in sync with rl_zoo3's values, and runnable with rl_zoo3's commands."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from rl_zoo3 import hyperparams_opt
+
+from sb3_damsgrad import PRESETS, TdAmsGrad
+from sb3_damsgrad.zoo import ALGOS, ENVS, TORCH_ADAM, VARIANTS, damsgrad_hyperparams, expected_files, zoo_hyperparams
+
+ROOT = Path(__file__).resolve().parents[1]
+#: overrides that make a run last a few seconds; everything else comes from the YAML
+SHORT = {
+    "ppo": ["n_envs:2", "n_steps:64", "batch_size:64", "n_epochs:1"],
+    "sac": ["learning_starts:100"],
+    "td3": ["learning_starts:100"],
+    "tqc": ["learning_starts:100"],
+}
+STEPS = {"ppo": "256", "sac": "300", "td3": "300", "tqc": "300"}
+
+
+def zoo(*args: str, cwd: Path, module: bool = False) -> str:
+    command = [sys.executable, "-m", "rl_zoo3.train"] if module else [str(Path(sys.executable).parent / "rl_zoo3"), "train"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    result = subprocess.run([*command, *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result.stdout
+
+
+def test_committed_yamls_are_the_generated_ones() -> None:
+    for path, text in expected_files(ROOT / "hyperparams").items():
+        assert path.read_text() == text, f"{path} is stale: run `python -m sb3_damsgrad.zoo`"
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("algo", ALGOS)
+def test_only_the_optimizer_differs_from_rl_zoo3(algo: str, variant: str) -> None:
+    namespace = {"nn": torch.nn}
+    for env in ENVS:
+        ours, theirs = damsgrad_hyperparams(algo, env, variant), zoo_hyperparams(algo, env)
+        assert {k: v for k, v in ours.items() if k not in ("policy_kwargs", "callback")} == {
+            k: v for k, v in theirs.items() if k != "policy_kwargs"
+        }
+        our_kwargs = eval(ours.get("policy_kwargs", "dict()"), namespace)
+        their_kwargs = eval(theirs.get("policy_kwargs", "dict()"), namespace)
+        optimizer = our_kwargs.pop("optimizer_class", None)
+        assert optimizer is (None if variant == TORCH_ADAM else PRESETS[variant])
+        optimizer_kwargs = our_kwargs.pop("optimizer_kwargs", {})
+        assert optimizer_kwargs == ({"eps": 1e-5} if algo == "ppo" and variant != TORCH_ADAM else {})
+        assert our_kwargs == their_kwargs
+
+
+def test_the_default_yamls_are_td_amsgrad() -> None:
+    for algo in ALGOS:
+        table = yaml.safe_load((ROOT / "hyperparams" / f"{algo}.yml").read_text())
+        assert set(table) == set(ENVS)
+        for entry in table.values():
+            assert "TdAmsGrad" in entry["policy_kwargs"]
+            assert any("VmaxReplacementCallback" in str(c) for c in entry["callback"])
+
+
+@pytest.mark.parametrize("env", ENVS)
+@pytest.mark.parametrize("algo", ALGOS)
+def test_every_entry_trains_with_rl_zoo3(algo: str, env: str, tmp_path: Path) -> None:
+    out = zoo("--algo", algo, "--env", env, "-conf", str(ROOT / "hyperparams" / f"{algo}.yml"), "-n", STEPS[algo],
+              "--hyperparams", *SHORT[algo], "-f", "logs", "--seed", "0", "--eval-freq", "-1", cwd=tmp_path)  # fmt: skip
+    rates = [line for line in out.splitlines() if "replacement_rate" in line]
+    assert rates, out[-2000:]
+    assert all(0.0 <= float(line.split("|")[2]) <= 1.0 for line in rates)
+    assert (tmp_path / "logs" / algo / f"{env}_1" / f"{env}.zip").exists()
+
+
+def test_python_m_train_then_enjoy(tmp_path: Path) -> None:
+    env = "InvertedPendulumBulletEnv-v0"
+    zoo("--algo", "sac", "--env", env, "-conf", str(ROOT / "hyperparams" / "sac.yml"), "-n", "200",
+        "--hyperparams", "learning_starts:100", "-f", "logs", "--seed", "0", "--eval-freq", "-1",
+        cwd=tmp_path, module=True)  # fmt: skip
+    enjoy = subprocess.run(
+        [str(Path(sys.executable).parent / "rl_zoo3"), "enjoy", "--algo", "sac", "--env", env, "-f", "logs", "--exp-id", "1",
+         "--no-render", "-n", "50", "--deterministic"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert enjoy.returncode == 0, enjoy.stdout[-2000:] + enjoy.stderr[-2000:]
+
+
+def test_optimize_searches_beta3_and_k_dof(tmp_path: Path) -> None:
+    out = zoo("--algo", "td3", "--env", "InvertedPendulumBulletEnv-v0", "-conf", str(ROOT / "hyperparams" / "td3.yml"),
+              "-n", "200", "--hyperparams", "learning_starts:100", "-optimize", "--n-trials", "2", "--n-jobs", "1",
+              "--sampler", "random", "--pruner", "none", "--n-evaluations", "1", "--eval-episodes", "1",
+              "--gym-packages", "sb3_damsgrad.tuning", "-f", "logs", "--seed", "0", cwd=tmp_path)  # fmt: skip
+    assert "one_minus_beta3" in out and "k_dof" in out, out[-3000:]
+
+
+def test_tuning_module_puts_damsgrad_in_every_sampler() -> None:
+    import optuna
+
+    import sb3_damsgrad.tuning  # noqa: F401  (installs the wrapped samplers)
+
+    trial = optuna.trial.FixedTrial(
+        {"one_minus_beta3": 1e-4, "k_dof": 2.0, "gamma": 0.99, "learning_rate": 1e-3, "batch_size": 64, "buffer_size": 10000,
+         "learning_starts": 0, "train_freq": 8, "tau": 0.01, "net_arch": "small", "noise_type": None, "noise_std": 0.1,
+         "activation_fn": "relu", "one_minus_gamma": 0.01, "batch_size_pow": 6, "learning_rate_": 1e-3},
+    )  # fmt: skip
+    try:
+        params = hyperparams_opt.HYPERPARAMS_SAMPLER["td3"](trial, 1, 1, {"using_her_replay_buffer": False})
+    except ValueError as error:  # rl_zoo3's own space asks for a parameter the fixed trial lacks
+        pytest.skip(f"rl_zoo3's td3 space changed: {error}")
+    kwargs = params["policy_kwargs"]
+    assert kwargs["optimizer_kwargs"]["beta3"] == pytest.approx(1 - 1e-4) and kwargs["optimizer_kwargs"]["k_dof"] == 2.0
+    assert kwargs["optimizer_class"].__name__ == "DAmsGrad"
+    assert TdAmsGrad.__mro__[1] is kwargs["optimizer_class"]
