@@ -115,6 +115,7 @@ class _Bucket:
     numels: list[int]
     counters: list[Tensor] = field(default_factory=list)
     counted_steps: int = 0
+    scratch: Tensor | None = None
 
 
 def _scalar(value: float, device: torch.device) -> float | Tensor:
@@ -140,11 +141,17 @@ def _t_momentum_weights(
     """
     dtype = bucket.params[0].dtype
     acc_dtype = torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
+    if bucket.scratch is None or bucket.scratch.dtype != acc_dtype:
+        # two reusable buffers the size of the largest tensor: fresh temporaries of that size cost
+        # more in page faults than the arithmetic on the CPU
+        bucket.scratch = torch.empty((2, max(bucket.numels)), dtype=acc_dtype, device=bucket.params[0].device)
     sq_dists = []
-    for g, m, v in zip(grads, bucket.exp_avgs, bucket.exp_avg_sqs):
-        if acc_dtype != dtype:
-            g, m, v = g.to(acc_dtype), m.to(acc_dtype), v.to(acc_dtype)
-        sq_dists.append(torch.sub(g, m).square_().div_(v.add(eps)).sum())
+    for g, m, v, n in zip(grads, bucket.exp_avgs, bucket.exp_avg_sqs, bucket.numels):
+        diff, ratio = bucket.scratch[0, :n], bucket.scratch[1, :n]
+        torch.sub(g, m, out=diff.view(g.shape))
+        torch.add(v, eps, out=ratio.view(g.shape))
+        torch.div(diff, ratio, out=ratio)
+        sq_dists.append(torch.dot(diff, ratio))
     device = bucket.params[0].device
     numels = torch.tensor(bucket.numels, dtype=acc_dtype, device=device)
     weights = numels * (k_dof + 1.0) / (torch.stack(sq_dists) + numels * k_dof)

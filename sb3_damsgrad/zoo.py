@@ -63,12 +63,15 @@ def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     return dict(table[source])
 
 
-def policy_kwargs_string(zoo_policy_kwargs: str | None, variant: str, on_policy: bool) -> str | None:
+def policy_kwargs_string(
+    zoo_policy_kwargs: str | None, variant: str, on_policy: bool, beta3: float | None = None
+) -> str | None:
     """The ``policy_kwargs`` string of a variant: rl_zoo3's, plus the optimizer.
 
     :param zoo_policy_kwargs: rl_zoo3's string, e.g. ``"dict(net_arch=[400, 300])"``, or ``None``
     :param variant: a name from :data:`VARIANTS`
     :param on_policy: keep SB3's ``eps=1e-5``, which ActorCriticPolicy gives torch Adam only
+    :param beta3: a ``beta3`` other than the preset's
     """
     if variant == TORCH_ADAM:
         return zoo_policy_kwargs
@@ -76,14 +79,21 @@ def policy_kwargs_string(zoo_policy_kwargs: str | None, variant: str, on_policy:
     if not (inner.startswith("dict(") and inner.endswith(")")):
         raise ValueError(f"cannot extend policy_kwargs={zoo_policy_kwargs!r}: expected 'dict(...)'")
     extra = f"optimizer_class=__import__('sb3_damsgrad').{PRESETS[variant].__name__}"
-    if on_policy:
-        extra += ", optimizer_kwargs=dict(eps=1e-5)"
+    optimizer_kwargs = ["eps=1e-5"] if on_policy else []
+    if beta3 is not None:
+        optimizer_kwargs.append(f"beta3={beta3!r}")
+    if optimizer_kwargs:
+        extra += f", optimizer_kwargs=dict({', '.join(optimizer_kwargs)})"
     body = inner[len("dict(") : -1].strip()
     return f"dict({body + ', ' if body else ''}{extra})"
 
 
 def damsgrad_hyperparams(
-    algo: str, env_id: str, variant: str = DEFAULT_VARIANT, log_freq: int = DEFAULT_LOG_FREQ
+    algo: str,
+    env_id: str,
+    variant: str = DEFAULT_VARIANT,
+    log_freq: int = DEFAULT_LOG_FREQ,
+    beta3: float | None = None,
 ) -> dict[str, Any]:
     """rl_zoo3's hyperparameters with only the optimizer changed, and the replacement callback on.
 
@@ -94,17 +104,21 @@ def damsgrad_hyperparams(
     :param env_id: environment id
     :param variant: a name from :data:`VARIANTS`
     :param log_freq: ``log_freq`` of :class:`~sb3_damsgrad.VmaxReplacementCallback`
+    :param beta3: a ``beta3`` other than the preset's
     """
     if variant not in VARIANTS:
         raise ValueError(f"Unknown variant={variant!r}; choose one of {list(VARIANTS)}")
     params = zoo_hyperparams(algo, env_id)
-    kwargs = policy_kwargs_string(params.get("policy_kwargs"), variant, algo in ON_POLICY_ALGOS)
+    kwargs = policy_kwargs_string(params.get("policy_kwargs"), variant, algo in ON_POLICY_ALGOS, beta3)
     if kwargs is not None:
         params["policy_kwargs"] = kwargs
     if variant != TORCH_ADAM:
         callbacks: list[Any] = []
         if algo in ENTROPY_ALGOS:
-            callbacks.append({"sb3_damsgrad.SwapOptimizerCallback": {"optimizer": variant}})
+            swap: dict[str, Any] = {"optimizer": variant}
+            if beta3 is not None:
+                swap["optimizer_kwargs"] = {"beta3": beta3}
+            callbacks.append({"sb3_damsgrad.SwapOptimizerCallback": swap})
         callbacks.append({"sb3_damsgrad.VmaxReplacementCallback": {"log_freq": log_freq}})
         params["callback"] = callbacks
     return params
