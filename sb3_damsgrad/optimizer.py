@@ -116,6 +116,7 @@ class _Bucket:
     counters: list[Tensor] = field(default_factory=list)
     counted_steps: int = 0
     scratch: Tensor | None = None
+    numel_tensor: Tensor | None = None
 
 
 def _scalar(value: float, device: torch.device) -> float | Tensor:
@@ -152,8 +153,9 @@ def _t_momentum_weights(
         torch.add(v, eps, out=ratio.view(g.shape))
         torch.div(diff, ratio, out=ratio)
         sq_dists.append(torch.dot(diff, ratio))
-    device = bucket.params[0].device
-    numels = torch.tensor(bucket.numels, dtype=acc_dtype, device=device)
+    numels = bucket.numel_tensor
+    if numels is None or numels.dtype != acc_dtype:
+        numels = bucket.numel_tensor = torch.tensor(bucket.numels, dtype=acc_dtype, device=bucket.params[0].device)
     weights = numels * (k_dof + 1.0) / (torch.stack(sq_dists) + numels * k_dof)
     old_totals = torch.stack(bucket.t_weights).to(acc_dtype)
     totals = old_totals + weights

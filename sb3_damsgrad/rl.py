@@ -1,0 +1,618 @@
+"""``sb3-damsgrad rl``: benchmark optimizers on existing SB3 agents with the RL Zoo, report with rliable.
+
+For every algo x env x optimizer variant x seed, one ``python -m rl_zoo3.train`` run with rl_zoo3's
+tuned hyperparameters where only the optimizer differs (:mod:`sb3_damsgrad.zoo`), periodic
+evaluation (rl_zoo3's EvalCallback) and TensorBoard logs (the replacement rate of
+:class:`~sb3_damsgrad.VmaxReplacementCallback`). Runs go in parallel processes (``--jobs``) or on a
+dask cluster (``--backend dask``); a finished run (its ``run.json`` exists) is skipped when the
+command is run again. The report: learning curves (IQM across seeds with 95% stratified-bootstrap
+CIs, rliable) beside the replacement rates, a final-score table (mean and IQM with 95% CIs, the
+number of optimizer updates next to the ``1/(1-beta3)`` timescale) and the probability that
+td-AmsGrad improves on each other variant; CSV, markdown and PNG.
+
+::
+
+    sb3-damsgrad rl --algos sac --envs InvertedPendulumBulletEnv-v0 --seeds 5 --steps 20000 --jobs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+import yaml
+
+from sb3_damsgrad.presets import preset
+from sb3_damsgrad.zoo import ENVS, TORCH_ADAM, damsgrad_hyperparams
+
+__all__ = ["Run", "RunConfig", "add_arguments", "main", "plan", "report", "run_all"]
+
+DEFAULT_VARIANTS = ("t-adam", "t-amsgrad", "td-amsgrad", TORCH_ADAM)
+PROPOSAL = "td-amsgrad"
+_VARIANT = re.compile(r"^\s*([A-Za-z_-]+)\s*(?:\(\s*beta3\s*=\s*([0-9.eE+-]+)\s*\))?\s*$")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """An optimizer variant: ``torch-adam`` (SB3's default) or a preset, optionally with its own ``beta3``.
+
+    :param name: the name in tables and folders, e.g. ``"td-amsgrad(beta3=0.999)"``
+    :param preset: the preset name, or ``"torch-adam"``
+    :param beta3: ``beta3`` given to the preset; ``None`` keeps its default
+    """
+
+    name: str
+    preset: str
+    beta3: float | None = None
+
+    @classmethod
+    def parse(cls, name: str) -> Variant:
+        """A variant from ``PRESET``, ``PRESET(beta3=VALUE)`` or ``torch-adam``.
+
+        :param name: the variant's name
+        """
+        match = _VARIANT.match(name)
+        if match is None:
+            raise ValueError(f"Cannot read variant name={name!r}: expected PRESET or PRESET(beta3=VALUE)")
+        key = match.group(1).lower().replace("_", "-")
+        if key != TORCH_ADAM:
+            preset(key)  # unknown names fail here
+        if match.group(2) is None:
+            return cls(key, key)
+        if key == TORCH_ADAM:
+            raise ValueError("torch-adam has no beta3")
+        beta3 = float(match.group(2))
+        return cls(f"{key}(beta3={beta3:g})", key, beta3)
+
+    def beta3_value(self) -> float | None:
+        """The ``beta3`` this variant trains with (``None`` for torch Adam)."""
+        if self.preset == TORCH_ADAM:
+            return None
+        if self.beta3 is not None:
+            return self.beta3
+        return float(preset(self.preset)([torch.zeros(1)]).defaults["beta3"])
+
+    @property
+    def folder(self) -> str:
+        """A file-system friendly form of the name."""
+        return re.sub(r"[^A-Za-z0-9_.-]+", "_", self.name).strip("_")
+
+
+def expand_variants(names: Sequence[str], extra_beta3: Sequence[float] = ()) -> list[Variant]:
+    """The variants named, then td-AmsGrad for each extra ``beta3``, without repeats.
+
+    :param names: variant names (see :meth:`Variant.parse`)
+    :param extra_beta3: ``beta3`` values to add as ``td-amsgrad(beta3=...)``
+    """
+    variants: dict[str, Variant] = {}
+    for name in [*names, *(f"{PROPOSAL}(beta3={b:g})" for b in extra_beta3)]:
+        variant = Variant.parse(name)
+        variants.setdefault(variant.name, variant)
+    return list(variants.values())
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What every run of a benchmark shares.
+
+    :param output_dir: the benchmark's folder
+    :param steps: environment steps per run (``-n`` of rl_zoo3)
+    :param eval_freq: evaluate every this many environment steps
+    :param eval_episodes: episodes per evaluation
+    :param overrides: extra ``--hyperparams`` for rl_zoo3, e.g. ``("learning_starts:1000",)``
+    :param log_freq: ``log_freq`` of the replacement callback
+    """
+
+    output_dir: Path
+    steps: int
+    eval_freq: int
+    eval_episodes: int = 5
+    overrides: tuple[str, ...] = ()
+    log_freq: int = 1000
+
+
+@dataclass(frozen=True)
+class Run:
+    """One training run of the grid.
+
+    :param algo: rl_zoo3 algorithm name
+    :param env: environment id
+    :param variant: the optimizer variant
+    :param seed: the seed
+    """
+
+    algo: str
+    env: str
+    variant: Variant
+    seed: int
+
+    def folder(self, config: RunConfig) -> Path:
+        """Where this run keeps its logs, model and ``run.json``.
+
+        :param config: the benchmark's configuration
+        """
+        return config.output_dir / "runs" / self.algo / self.env / self.variant.folder / f"seed{self.seed}"
+
+    def done(self, config: RunConfig) -> bool:
+        """Whether the run finished before (its ``run.json`` exists).
+
+        :param config: the benchmark's configuration
+        """
+        return (self.folder(config) / "run.json").exists()
+
+
+def write_hyperparams(run: Run, config: RunConfig) -> Path:
+    """The RL Zoo YAML of a run's variant (shared by all seeds), written from rl_zoo3's values.
+
+    :param run: the run
+    :param config: the benchmark's configuration
+    """
+    path = config.output_dir / "hyperparams" / run.variant.folder / f"{run.algo}.yml"
+    table = yaml.safe_load(path.read_text()) if path.exists() else {}
+    if run.env not in table:
+        table[run.env] = damsgrad_hyperparams(run.algo, run.env, run.variant.preset, config.log_freq, beta3=run.variant.beta3)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(yaml.safe_dump(table, sort_keys=False, width=200))
+    return path
+
+
+def command(run: Run, config: RunConfig, hyperparams_file: Path) -> list[str]:
+    """The rl_zoo3 command line of a run.
+
+    :param run: the run
+    :param config: the benchmark's configuration
+    :param hyperparams_file: the YAML from :func:`write_hyperparams`
+    """
+    folder = run.folder(config)
+    args = [
+        sys.executable, "-m", "rl_zoo3.train",
+        "--algo", run.algo, "--env", run.env, "-conf", str(hyperparams_file),
+        "-n", str(config.steps), "--seed", str(run.seed),
+        "-f", str(folder / "logs"), "-tb", str(folder / "tb"),
+        "--eval-freq", str(config.eval_freq), "--eval-episodes", str(config.eval_episodes), "--n-eval-envs", "1",
+        "--log-interval", "-1", "--verbose", "1",
+    ]  # fmt: skip
+    if config.overrides:
+        args += ["--hyperparams", *config.overrides]
+    return args
+
+
+def execute(run: Run, config: RunConfig, hyperparams_file: Path) -> dict[str, Any]:
+    """Train one run (unless it is done) and write its ``run.json``.
+
+    :param run: the run
+    :param config: the benchmark's configuration
+    :param hyperparams_file: the YAML from :func:`write_hyperparams`
+    :return: the content of ``run.json``
+    """
+    folder = run.folder(config)
+    if run.done(config):
+        return dict(json.loads((folder / "run.json").read_text()), skipped=True)
+    shutil.rmtree(folder, ignore_errors=True)  # a run that did not finish starts again
+    folder.mkdir(parents=True)
+    args = command(run, config, hyperparams_file)
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    start = time.perf_counter()
+    with open(folder / "train.log", "w") as log:
+        result = subprocess.run(args, stdout=log, stderr=subprocess.STDOUT, env=env, check=False)
+    wall = time.perf_counter() - start
+    if result.returncode != 0:
+        tail = (folder / "train.log").read_text()[-2000:]
+        raise RuntimeError(f"run {run} failed with exit code {result.returncode}:\n{tail}")
+    info = {
+        **{k: v for k, v in asdict(run).items() if k != "variant"},
+        "variant": run.variant.name,
+        "beta3": run.variant.beta3_value(),
+        "command": " ".join(args),
+        "wall_time_s": round(wall, 1),
+        "optimizer_updates": optimizer_updates(_model_zip(folder)),
+        "python": platform.python_version(),
+    }
+    (folder / "run.json").write_text(json.dumps(info, indent=2))
+    return info
+
+
+def _model_zip(folder: Path) -> Path:
+    zips = sorted((folder / "logs").glob("*/*/*.zip"))
+    final = [z for z in zips if z.stem == z.parent.name.rsplit("_", 1)[0] and not z.stem.startswith("best")]
+    if not final:
+        raise FileNotFoundError(f"no final model under {folder / 'logs'}")
+    return final[0]
+
+
+def optimizer_updates(model_zip: Path) -> int:
+    """The number of optimizer steps a saved agent took: the largest ``step`` in its optimizers' state.
+
+    :param model_zip: an SB3 model file
+    """
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    _, params, _ = load_from_zip_file(model_zip, device="cpu", load_data=False)
+    optimizer_states: list[Any] = [v for k, v in (params or {}).items() if "optimizer" in k]
+    steps = [float(s["step"]) for value in optimizer_states for s in value.get("state", {}).values() if "step" in s]
+    return int(max(steps, default=0))
+
+
+Backend = Callable[[list[tuple[Run, Path]], RunConfig, int], Iterable[dict[str, Any]]]
+
+
+def _local_backend(todo: list[tuple[Run, Path]], config: RunConfig, jobs: int) -> Iterable[dict[str, Any]]:
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        futures: list[Future[dict[str, Any]]] = [pool.submit(execute, run, config, path) for run, path in todo]
+        for future in as_completed(futures):
+            yield future.result()
+
+
+def _dask_backend(scheduler: str | None) -> Backend:
+    def backend(todo: list[tuple[Run, Path]], config: RunConfig, jobs: int) -> Iterable[dict[str, Any]]:
+        from dask.distributed import Client, LocalCluster
+        from dask.distributed import as_completed as dask_completed
+
+        cluster = None if scheduler else LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True)
+        with Client(scheduler or cluster) as client:
+            futures = [client.submit(execute, run, config, path, pure=False) for run, path in todo]
+            for future in dask_completed(futures):
+                yield future.result()
+        if cluster is not None:
+            cluster.close()
+
+    return backend
+
+
+def plan(algos: Sequence[str], envs: Sequence[str], variants: Sequence[Variant], seeds: Sequence[int]) -> list[Run]:
+    """Every run of the grid.
+
+    :param algos: rl_zoo3 algorithm names
+    :param envs: environment ids
+    :param variants: optimizer variants
+    :param seeds: seeds
+    """
+    return [Run(a, e, v, s) for a in algos for e in envs for v in variants for s in seeds]
+
+
+def run_all(runs: Sequence[Run], config: RunConfig, jobs: int = 1, backend: Backend | None = None) -> list[dict[str, Any]]:
+    """Train every run that is not done, with a progress bar.
+
+    :param runs: the runs
+    :param config: the benchmark's configuration
+    :param jobs: runs at the same time
+    :param backend: where runs execute (default: local processes)
+    :return: the ``run.json`` content of every run
+    """
+    from tqdm.auto import tqdm
+
+    infos = [dict(json.loads((r.folder(config) / "run.json").read_text()), skipped=True) for r in runs if r.done(config)]
+    todo = [(r, write_hyperparams(r, config)) for r in runs if not r.done(config)]
+    with tqdm(total=len(runs), initial=len(infos), desc="rl runs", unit="run") as bar:
+        for info in (backend or _local_backend)(todo, config, jobs):
+            infos.append(info)
+            bar.set_postfix_str(f"{info['algo']} {info['variant']} seed{info['seed']} {info['wall_time_s']}s")
+            bar.update()
+    return infos
+
+
+# ---------------------------------------------------------------------------------------------- report
+def load_curves(config: RunConfig, runs: Sequence[Run]) -> pd.DataFrame:
+    """Evaluation returns of every finished run: one row per (run, evaluation).
+
+    :param config: the benchmark's configuration
+    :param runs: the runs
+    """
+    rows = []
+    for run in runs:
+        if not run.done(config):
+            continue
+        for npz in run.folder(config).glob("logs/*/*/evaluations.npz"):
+            data = np.load(npz)
+            for timestep, returns in zip(data["timesteps"], data["results"]):
+                rows.append((run.algo, run.env, run.variant.name, run.seed, int(timestep), float(np.mean(returns))))
+    return pd.DataFrame(rows, columns=["algo", "env", "variant", "seed", "timesteps", "return"])
+
+
+def load_replacement_rates(config: RunConfig, runs: Sequence[Run]) -> pd.DataFrame:
+    """The ``damsgrad/*_replacement_rate`` scalars of every finished run, from its TensorBoard logs.
+
+    :param config: the benchmark's configuration
+    :param runs: the runs
+    """
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    rows = []
+    for run in runs:
+        if not run.done(config):
+            continue
+        for events in run.folder(config).glob("tb/**/events.out.tfevents.*"):
+            accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
+            accumulator.Reload()
+            for tag in accumulator.Tags()["scalars"]:
+                if tag.startswith("damsgrad/") and tag.endswith("_replacement_rate") and tag.count("/") == 1:
+                    optimizer = tag.removeprefix("damsgrad/").removesuffix("_replacement_rate")
+                    for event in accumulator.Scalars(tag):
+                        rows.append((run.algo, run.env, run.variant.name, run.seed, optimizer, event.step, event.value))
+    return pd.DataFrame(rows, columns=["algo", "env", "variant", "seed", "optimizer", "timesteps", "rate"])
+
+
+def _score_matrix(curves: pd.DataFrame) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Returns per variant as (seeds, evaluations), on the evaluation points all runs share."""
+    table = curves.pivot_table(index=["variant", "seed"], columns="timesteps", values="return")
+    table = table.dropna(axis=1)
+    frames = table.columns.to_numpy()
+    return frames, {variant: table.loc[variant].to_numpy() for variant in table.index.get_level_values(0).unique()}
+
+
+def final_scores(curves: pd.DataFrame, last: int = 1) -> pd.DataFrame:
+    """Each run's final score: the mean return of its last ``last`` evaluations.
+
+    :param curves: from :func:`load_curves`
+    :param last: number of final evaluations averaged
+    """
+    ordered = curves.sort_values("timesteps")
+    tail = ordered.groupby(["algo", "env", "variant", "seed"]).tail(last)
+    return tail.groupby(["algo", "env", "variant", "seed"], as_index=False)["return"].mean()
+
+
+def _interval(score_dict: dict[str, np.ndarray], func: Callable[[np.ndarray], np.ndarray], reps: int, seed: int) -> Any:
+    from rliable import library as rly
+
+    return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=np.random.RandomState(seed))
+
+
+def score_table(finals: pd.DataFrame, infos: Sequence[dict[str, Any]], reps: int = 2000, seed: int = 0) -> pd.DataFrame:
+    """Per (algo, env, variant): runs, optimizer updates, beta3 timescale, mean and IQM with 95% CIs.
+
+    :param finals: from :func:`final_scores`
+    :param infos: the ``run.json`` contents
+    :param reps: bootstrap replications
+    :param seed: seed of the bootstrap
+    """
+    from rliable import metrics
+
+    updates = pd.DataFrame(infos)
+    rows = []
+    for (algo, env), task in finals.groupby(["algo", "env"]):
+        scores = {v: g["return"].to_numpy()[:, None] for v, g in task.groupby("variant")}
+        means, mean_ci = _interval(scores, lambda x: np.array([metrics.aggregate_mean(x)]), reps, seed)
+        iqms, iqm_ci = _interval(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps, seed)
+        for variant in scores:
+            these = updates[(updates["algo"] == algo) & (updates["env"] == env) & (updates["variant"] == variant)]
+            beta3 = these["beta3"].dropna()
+            timescale = 1 / (1 - float(beta3.iloc[0])) if len(beta3) and float(beta3.iloc[0]) < 1 else math.inf
+            rows.append(
+                {
+                    "algo": algo,
+                    "env": env,
+                    "variant": variant,
+                    "runs": len(scores[variant]),
+                    "optimizer_updates": int(these["optimizer_updates"].median()) if len(these) else None,
+                    "beta3": float(beta3.iloc[0]) if len(beta3) else None,
+                    "1/(1-beta3)": timescale if len(beta3) else None,
+                    "mean": float(means[variant][0]),
+                    "mean_ci_low": float(mean_ci[variant][0, 0]),
+                    "mean_ci_high": float(mean_ci[variant][1, 0]),
+                    "iqm": float(iqms[variant][0]),
+                    "iqm_ci_low": float(iqm_ci[variant][0, 0]),
+                    "iqm_ci_high": float(iqm_ci[variant][1, 0]),
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def improvement_table(finals: pd.DataFrame, proposal: str = PROPOSAL, reps: int = 2000, seed: int = 0) -> pd.DataFrame:
+    """P(``proposal`` > each other variant) per (algo, env), with 95% bootstrap CIs (rliable).
+
+    :param finals: from :func:`final_scores`
+    :param proposal: the variant compared against the others
+    :param reps: bootstrap replications
+    :param seed: seed of the bootstrap
+    """
+    from rliable import metrics
+
+    rows = []
+    for (algo, env), task in finals.groupby(["algo", "env"]):
+        scores = {v: g.sort_values("seed")["return"].to_numpy()[:, None] for v, g in task.groupby("variant")}
+        if proposal not in scores:
+            continue
+        pairs = {f"{proposal},{v}": (scores[proposal], s) for v, s in scores.items() if v != proposal}
+        if not pairs:
+            continue
+        points, intervals = _interval(pairs, metrics.probability_of_improvement, reps, seed)  # type: ignore[arg-type]
+        for pair, point in points.items():
+            rows.append(
+                {
+                    "algo": algo,
+                    "env": env,
+                    "comparison": pair.replace(",", " > "),
+                    "probability": float(np.asarray(point).ravel()[0]),
+                    "ci_low": float(np.asarray(intervals[pair]).ravel()[0]),
+                    "ci_high": float(np.asarray(intervals[pair]).ravel()[1]),
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def plot(curves: pd.DataFrame, rates: pd.DataFrame, path: Path, reps: int = 2000, seed: int = 0) -> None:
+    """Learning curves (IQM across seeds, 95% CIs) above the replacement rates, one column per task.
+
+    :param curves: from :func:`load_curves`
+    :param rates: from :func:`load_replacement_rates`
+    :param path: the PNG to write
+    :param reps: bootstrap replications
+    :param seed: seed of the bootstrap
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from rliable import metrics
+
+    tasks = sorted(curves.groupby(["algo", "env"]).groups)
+    fig, axes = plt.subplots(2, len(tasks), figsize=(6 * len(tasks), 8), squeeze=False)
+    variants = sorted(curves["variant"].unique())
+    colors = {variant: plt.get_cmap("tab10")(i % 10) for i, variant in enumerate(variants)}
+    for column, (algo, env) in enumerate(tasks):
+        frames, scores = _score_matrix(curves[(curves["algo"] == algo) & (curves["env"] == env)])
+        iqm = lambda x: np.array([metrics.aggregate_iqm(x[:, i]) for i in range(x.shape[1])])  # noqa: E731
+        points, intervals = _interval(scores, iqm, reps, seed)
+        ax = axes[0, column]
+        for variant in variants:
+            if variant in points:
+                ax.plot(frames, points[variant], color=colors[variant], label=variant)
+                ax.fill_between(frames, intervals[variant][0], intervals[variant][1], color=colors[variant], alpha=0.2)
+        ax.set_title(f"{algo.upper()} {env}")
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("evaluation return (IQM, 95% CI)")
+        ax.legend(fontsize="small")
+        ax = axes[1, column]
+        task_rates = rates[(rates["algo"] == algo) & (rates["env"] == env)] if len(rates) else rates
+        for (variant, optimizer), group in task_rates.groupby(["variant", "optimizer"]) if len(task_rates) else []:
+            mean = group.groupby("timesteps")["rate"].mean()
+            style = "-" if optimizer in ("critic", "policy") else ":"
+            ax.plot(mean.index, mean.to_numpy(), style, color=colors.get(variant), label=f"{variant} {optimizer}")
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("v_max replacement rate (mean over seeds)")
+        ax.set_ylim(-0.02, 1.02)
+        if len(task_rates):
+            ax.legend(fontsize="x-small", ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _versions() -> str:
+    from importlib.metadata import version
+
+    names = ("torch", "stable-baselines3", "sb3-contrib", "rl-zoo3", "pybullet", "rliable", "sb3-damsgrad")
+    return ", ".join(f"{name} {version(name)}" for name in names) + f", Python {platform.python_version()}"
+
+
+def _markdown(frame: pd.DataFrame) -> str:
+    if frame.empty:
+        return "(no rows)\n"
+    header = "| " + " | ".join(map(str, frame.columns)) + " |\n|" + "---|" * len(frame.columns) + "\n"
+    cells = frame.apply(lambda row: "| " + " | ".join(_cell(v) for v in row) + " |", axis=1)
+    return header + "\n".join(cells) + "\n"
+
+
+def _cell(value: Any) -> str:
+    if isinstance(value, float):
+        return "inf" if math.isinf(value) else ("" if math.isnan(value) else f"{value:.6g}")
+    return "" if value is None else str(value)
+
+
+def report(
+    runs: Sequence[Run], config: RunConfig, infos: Sequence[dict[str, Any]], reps: int = 2000, command_line: str = ""
+) -> str:
+    """Write curves, tables and the figure into ``config.output_dir``; return the markdown report.
+
+    :param runs: the runs of the grid
+    :param config: the benchmark's configuration
+    :param infos: the ``run.json`` contents
+    :param reps: bootstrap replications
+    :param command_line: the command that produced the results, quoted in the report
+    """
+    out = config.output_dir
+    curves = load_curves(config, runs)
+    rates = load_replacement_rates(config, runs)
+    curves.to_csv(out / "curves.csv", index=False)
+    rates.to_csv(out / "replacement_rates.csv", index=False)
+    pd.DataFrame(infos).drop(columns=["skipped"], errors="ignore").to_csv(out / "runs.csv", index=False)
+    finals = final_scores(curves)
+    finals.to_csv(out / "final_scores.csv", index=False)
+    scores = score_table(finals, infos, reps=reps)
+    scores.to_csv(out / "scores.csv", index=False)
+    improvement = improvement_table(finals, reps=reps)
+    improvement.to_csv(out / "probability_of_improvement.csv", index=False)
+    plot(curves, rates, out / "curves.png", reps=reps)
+    wall = sum(float(i.get("wall_time_s", 0)) for i in infos)
+    text = (
+        "# RL benchmark\n\n"
+        f"Command: `{command_line}`\n\n"
+        f"Versions: {_versions()}; {platform.machine()} CPU, {os.cpu_count()} cores.\n\n"
+        f"{len(infos)} runs of {config.steps} environment steps, evaluation every {config.eval_freq} steps "
+        f"({config.eval_episodes} episodes); total training wall time {wall / 60:.1f} min.\n"
+        f"rl_zoo3 overrides: {' '.join(config.overrides) or 'none'}.\n\n"
+        "## Final score (last evaluation), mean and IQM with 95% stratified-bootstrap CIs\n\n"
+        f"{_markdown(scores)}\n"
+        f"## Probability of improvement of {PROPOSAL} (95% CIs)\n\n{_markdown(improvement)}\n"
+        "![learning curves and replacement rates](curves.png)\n"
+    )
+    (out / "report.md").write_text(text)
+    return text
+
+
+# ---------------------------------------------------------------------------------------------- command line
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of ``sb3-damsgrad rl``.
+
+    :param parser: the subcommand's parser
+    """
+    parser.add_argument("--algos", nargs="+", default=["sac"], help="rl_zoo3 algorithm names")
+    parser.add_argument("--envs", nargs="+", default=[ENVS[0]], help="environment ids")
+    parser.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS), help="PRESET, PRESET(beta3=V) or torch-adam")
+    parser.add_argument("--beta3", nargs="*", type=float, default=[], help="extra td-amsgrad beta3 values to sweep")
+    parser.add_argument("--seeds", type=int, default=5, help="number of seeds (0, 1, ...)")
+    parser.add_argument("--steps", type=int, default=20_000, help="environment steps per run")
+    parser.add_argument("--eval-freq", type=int, default=2_000, help="evaluate every this many steps")
+    parser.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
+    parser.add_argument("--hyperparams", nargs="*", default=[], help="extra rl_zoo3 --hyperparams, e.g. learning_starts:1000")
+    parser.add_argument("--log-freq", type=int, default=1000, help="steps between replacement-rate records")
+    parser.add_argument("--jobs", type=int, default=1, help="runs in parallel")
+    parser.add_argument("--backend", choices=["local", "dask"], default="local", help="where runs execute")
+    parser.add_argument("--scheduler", default=None, help="dask scheduler address (default: a local cluster)")
+    parser.add_argument("--bootstrap-reps", type=int, default=2000, help="bootstrap replications of the CIs")
+    parser.add_argument("--output-dir", type=Path, default=Path("docs/results/rl"), help="output folder")
+
+
+def command_line(args: argparse.Namespace) -> str:
+    """The ``sb3-damsgrad rl`` command line that gives these options.
+
+    :param args: the parsed options
+    """
+    parts = ["sb3-damsgrad", "rl"]
+    for key, value in vars(args).items():
+        if key in ("run", "command") or value is None or value == []:
+            continue
+        values = value if isinstance(value, list) else [value]
+        parts += [f"--{key.replace('_', '-')}", *(shlex.quote(str(v)) for v in values)]
+    return " ".join(parts)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``sb3-damsgrad rl``.
+
+    :param args: the parsed options
+    """
+    config = RunConfig(
+        output_dir=args.output_dir.resolve(),
+        steps=args.steps,
+        eval_freq=args.eval_freq,
+        eval_episodes=args.eval_episodes,
+        overrides=tuple(args.hyperparams),
+        log_freq=args.log_freq,
+    )
+    config.output_dir.mkdir(parents=True, exist_ok=True)
+    variants = expand_variants(args.variants, args.beta3)
+    runs = plan(args.algos, args.envs, variants, list(range(args.seeds)))
+    backend = _dask_backend(args.scheduler) if args.backend == "dask" else None
+    start = time.perf_counter()
+    infos = run_all(runs, config, jobs=args.jobs, backend=backend)
+    print(report(runs, config, infos, reps=args.bootstrap_reps, command_line=command_line(args)))
+    print(f"wall time {time.perf_counter() - start:.0f} s; results in {config.output_dir}")
+    return 0

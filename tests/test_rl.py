@@ -1,0 +1,62 @@
+"""`sb3-damsgrad rl` in a tiny configuration: runs, resume, report files, the dask backend."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from sb3_damsgrad.__main__ import main
+from sb3_damsgrad.rl import Variant, expand_variants
+
+TINY = ["--algos", "td3", "--envs", "InvertedPendulumBulletEnv-v0", "--seeds", "1", "--steps", "200",
+        "--eval-freq", "100", "--eval-episodes", "1", "--hyperparams", "learning_starts:100", "--log-freq", "50",
+        "--bootstrap-reps", "100"]  # fmt: skip
+
+
+def test_variants_parse_presets_beta3_and_torch_adam() -> None:
+    assert Variant.parse("td-amsgrad(beta3=0.999)") == Variant("td-amsgrad(beta3=0.999)", "td-amsgrad", 0.999)
+    assert Variant.parse("torch-adam").beta3_value() is None
+    assert Variant.parse("t-adam").beta3_value() == 0.999
+    assert [v.name for v in expand_variants(["t-adam", "td-amsgrad"], [0.999, 0.999])] == [
+        "t-adam", "td-amsgrad", "td-amsgrad(beta3=0.999)",
+    ]  # fmt: skip
+    with pytest.raises(ValueError, match="name"):
+        Variant.parse("sgd")
+
+
+def test_rl_runs_reports_and_resumes(tmp_path: Path) -> None:
+    out = tmp_path / "rl"
+    args = [*TINY, "--variants", "t-adam", "td-amsgrad(beta3=0.999)", "--jobs", "2", "--output-dir", str(out)]
+    assert main(["rl", *args]) == 0
+    for name in ("report.md", "curves.png", "curves.csv", "scores.csv", "final_scores.csv", "runs.csv",
+                 "probability_of_improvement.csv", "replacement_rates.csv"):  # fmt: skip
+        assert (out / name).stat().st_size > 0, name
+    scores = pd.read_csv(out / "scores.csv")
+    assert sorted(scores["variant"]) == ["t-adam", "td-amsgrad(beta3=0.999)"]
+    assert (scores["optimizer_updates"] > 0).all() and (scores["runs"] == 1).all()
+    assert scores.set_index("variant").loc["td-amsgrad(beta3=0.999)", "1/(1-beta3)"] == pytest.approx(1000)
+    rates = pd.read_csv(out / "replacement_rates.csv")
+    assert set(rates["variant"]) == {"t-adam", "td-amsgrad(beta3=0.999)"}
+    assert rates["rate"].between(0, 1).all()
+    assert (rates[rates["variant"] == "t-adam"]["rate"] == 1.0).all()  # beta3 = beta2 is Adam: always replaced
+    report = (out / "report.md").read_text()
+    assert "IQM" in report and "td-amsgrad" in report
+
+    run_json = next(out.glob("runs/**/run.json"))
+    before = run_json.stat().st_mtime_ns
+    assert main(["rl", *args]) == 0  # finished runs are skipped
+    assert run_json.stat().st_mtime_ns == before
+    info = json.loads(run_json.read_text())
+    assert "-m rl_zoo3.train" in info["command"] and info["wall_time_s"] > 0
+
+
+def test_rl_on_a_local_dask_cluster(tmp_path: Path) -> None:
+    pytest.importorskip("dask.distributed")
+    out = tmp_path / "dask"
+    args = [*TINY, "--seeds", "2", "--variants", "td-amsgrad", "--backend", "dask", "--jobs", "2", "--output-dir", str(out)]
+    assert main(["rl", *args]) == 0
+    runs = pd.read_csv(out / "runs.csv")
+    assert sorted(runs["seed"]) == [0, 1] and (runs["optimizer_updates"] > 0).all()
