@@ -1,0 +1,119 @@
+"""The ``nonstationary`` experiment: the CLI in a tiny configuration, and v_max replacement after the drop."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from sb3_damsgrad.__main__ import main
+from sb3_damsgrad.nonstationary import Config, Variant, expand_variants, parse_variant
+
+STEPS_PER_PHASE = 400
+SCALES = (1.0, 10.0, 0.1, 1.0)
+LOG_EVERY = 50
+# beta2 = 0.99 and beta3 = 0.995 shrink the paper's timescales (1e3 and 1e5 updates) so that d-AmsGrad
+# forgets the x10 phase's v_max within a few hundred updates; beta3 must stay above beta2, or it is Adam
+TINY = [
+    "nonstationary",
+    "--variants", "amsgrad",
+    "--beta3", "0.995",
+    "--betas", "0.9", "0.99",
+    "--seeds", "0",
+    "--steps", str(STEPS_PER_PHASE),
+    "--scales", *(f"{s:g}" for s in SCALES),
+    "--log-every", str(LOG_EVERY),
+    "--hidden", "32",
+    "--layers", "2",
+    "--batch-size", "32",
+    "--no-progress",
+]  # fmt: skip
+VARIANTS = ["amsgrad", "d-amsgrad(beta3=0.995)", "td-amsgrad(beta3=0.995)"]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    output = tmp_path_factory.mktemp("nonstationary")
+    assert main([*TINY, "--output-dir", str(output)]) == 0
+    return output
+
+
+def test_writes_curves_summary_figure_and_report(tiny_run: Path) -> None:
+    curves = pd.read_csv(tiny_run / "curves.csv")
+    assert list(curves["variant"].unique()) == VARIANTS
+    windows_per_run = len(SCALES) * STEPS_PER_PHASE // LOG_EVERY
+    assert len(curves) == len(VARIANTS) * windows_per_run
+    for _, run in curves.groupby("variant"):
+        assert run["step"].tolist() == [LOG_EVERY * (i + 1) for i in range(windows_per_run)]
+        assert run["updates"].sum() == len(SCALES) * STEPS_PER_PHASE
+    assert curves["loss"].gt(0).all() and curves["replacement_rate"].between(0, 1).all()
+    assert (curves["normalized_loss"] * curves["scale"] ** 2).to_numpy() == pytest.approx(curves["loss"].to_numpy())
+
+    summary = pd.read_csv(tiny_run / "summary.csv")
+    assert len(summary) == len(VARIANTS) * len(SCALES)
+    assert summary["scale"].tolist() == list(SCALES) * len(VARIANTS)
+
+    assert (tiny_run / "nonstationary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (tiny_run / "nonstationary.md").read_text()
+    for name in ("AMSGrad", "d-AmsGrad(beta3=0.995)", "td-AmsGrad(beta3=0.995)", "1/(1-beta3)", "updates per run"):
+        assert name in report
+    # the number of updates is stated next to each beta3 timescale: 1/(1-0.995) = 200
+    assert f"| d-AmsGrad(beta3=0.995) | 0.995 | 200 | inf | {len(SCALES) * STEPS_PER_PHASE} | {STEPS_PER_PHASE} |" in report
+    assert f"| AMSGrad | 1 | inf | inf | {len(SCALES) * STEPS_PER_PHASE} |" in report
+
+
+def test_d_amsgrad_replaces_vmax_again_after_the_drop(tiny_run: Path) -> None:
+    curves = pd.read_csv(tiny_run / "curves.csv")
+    drop = SCALES.index(0.1) * STEPS_PER_PHASE
+    # the first windows after the drop still carry the x10 phase's large errors
+    after = curves[curves["step"] > drop + STEPS_PER_PHASE // 2]
+    rates = {name: run["replacement_rate"] for name, run in after.groupby("variant")}
+    assert rates["amsgrad"].max() < 1e-4
+    for name in VARIANTS[1:]:
+        assert rates[name].iloc[-4:].min() > 1e-4  # it keeps replacing until the end
+        assert rates[name].mean() > 1e-3 > 10 * rates["amsgrad"].mean()
+    # before the jump every optimizer replaces v_max often: v is still growing
+    first_phase = curves[curves["phase"] == 0].groupby("variant")["replacement_rate"].mean()
+    assert (first_phase > 0.05).all()
+
+
+def test_prints_the_report(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    args = [*TINY, "--variants", "adam", "--beta3", "--steps", "20", "--log-every", "10", "--output-dir", str(tmp_path)]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "Adam" in out and "updates per run" in out
+    rates = pd.read_csv(tmp_path / "curves.csv")["replacement_rate"]
+    assert (rates == 1.0).all()  # Adam: beta3 = beta2, v_max is always v
+
+
+def test_variant_names() -> None:
+    assert parse_variant("td-amsgrad") == Variant("td-amsgrad", "td-amsgrad", None)
+    assert parse_variant("TD_AmsGrad(beta3=0.9990)") == Variant("td-amsgrad(beta3=0.999)", "td-amsgrad", 0.999)
+    with pytest.raises(ValueError):
+        parse_variant("sgd")
+    with pytest.raises(ValueError):
+        parse_variant("amsgrad(beta2=0.9)")
+    names = [v.name for v in expand_variants(["amsgrad", "d-amsgrad(beta3=0.999)"], [0.999, 0.9999])]
+    assert names == [
+        "amsgrad",
+        "d-amsgrad(beta3=0.999)",
+        "td-amsgrad(beta3=0.999)",
+        "d-amsgrad(beta3=0.9999)",
+        "td-amsgrad(beta3=0.9999)",
+    ]
+
+
+def test_variant_hyperparameters() -> None:
+    assert parse_variant("adam").hyperparameters((0.9, 0.99)) == (0.99, math.inf)
+    assert parse_variant("td-amsgrad").hyperparameters((0.9, 0.999)) == (0.99999, 1.0)
+    assert parse_variant("t-amsgrad(beta3=0.9995)").hyperparameters((0.9, 0.999)) == (0.9995, 1.0)
+
+
+def test_config_validation() -> None:
+    assert Config(scales=(1.0, 2.0), steps_per_phase=10).total_steps == 20
+    with pytest.raises(ValueError, match="scales"):
+        Config(scales=())
+    with pytest.raises(ValueError, match="log_every"):
+        Config(log_every=0)

@@ -1,0 +1,88 @@
+"""The ``rastrigin`` experiment: the CLI in a tiny configuration, and runs that reach the global minimum."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import torch
+
+from sb3_damsgrad import PRESETS
+from sb3_damsgrad.__main__ import main
+from sb3_damsgrad.rastrigin import START, display_name, markdown_table, optimize, rastrigin, rastrigin_grad
+
+COLUMNS = ["variant", "lr", "k_dof", "final_x1", "final_x2", "final_distance", "final_loss", "reached"]
+
+
+def test_cli_writes_figure_table_and_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["rastrigin", "--output-dir", str(tmp_path), "--variants", "amsgrad", "td-amsgrad"]
+    assert main([*args, "--trials", "3", "--steps", "200", "--seed", "1", "--no-progress"]) == 0
+    table = pd.read_csv(tmp_path / "rastrigin.csv", float_precision="round_trip")
+    assert table["variant"].tolist() == ["amsgrad", "td-amsgrad"]
+    assert set(COLUMNS) <= set(table.columns)
+    assert table["trials"].eq(3).all() and table["steps"].eq(200).all()
+    assert table["lr"].between(1e-3, 10.0).all()
+    amsgrad, td_amsgrad = table.itertuples(index=False)
+    assert math.isinf(amsgrad.k_dof) and 0.1 <= td_amsgrad.k_dof <= 100.0  # only t-variants tune k_dof
+    for row in (amsgrad, td_amsgrad):
+        # the reported point is where the best trial's hyperparameters end, again
+        end = optimize(row.variant, row.lr, None if math.isinf(row.k_dof) else row.k_dof, steps=200)[-1]
+        assert (row.final_x1, row.final_x2) == tuple(end.tolist())
+        assert row.final_distance == pytest.approx(math.hypot(row.final_x1, row.final_x2))
+        assert row.final_loss == pytest.approx(float(rastrigin(end)))
+
+    assert (tmp_path / "rastrigin.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (tmp_path / "rastrigin.md").read_text()
+    assert "| AMSGrad |" in report and "| td-AmsGrad |" in report
+    out = capsys.readouterr().out
+    assert out.count("final distance to (0, 0)") == 2
+    assert f"{amsgrad.final_distance:.3g}" in out
+
+
+@pytest.mark.parametrize(
+    "variant, lr, k_dof, steps",
+    [
+        # inside the central basin from step ~200 on, 1e-12 away at step 500, for every lr in about [0.875, 0.882]
+        ("amsgrad", 0.8776, None, 500),
+        ("d-amsgrad", 0.8776, None, 500),
+        # td-AmsGrad has no such window (its paths are chaotic at these lr), so no point of it is pinned here
+    ],
+)
+def test_reaches_the_global_minimum(variant: str, lr: float, k_dof: float | None, steps: int) -> None:
+    trajectory = optimize(variant, lr, k_dof, steps)
+    assert float(torch.linalg.vector_norm(trajectory[-1])) < 1e-3
+
+
+def test_amsgrad_leaves_the_minimum_again_later() -> None:
+    # with v_max fixed, the bias correction sqrt(1 - beta2^t) keeps raising the step until the minimum
+    # turns unstable (lr_eff * L'' passes 2 (1 + beta1) / (1 - beta1)): 1e-16 at step 700, 1e-3 by 1000
+    distances = torch.linalg.vector_norm(optimize("amsgrad", 0.8776, None, 1000), dim=1)
+    assert distances[700] < 1e-12 and distances[1000] > 1e-3
+
+
+def test_optimize_trajectory() -> None:
+    trajectory = optimize("td-amsgrad", 0.5, 2.0, steps=50)
+    assert trajectory.shape == (51, 2) and trajectory.dtype == torch.float64
+    assert trajectory[0].tolist() == list(START)
+    assert torch.equal(trajectory, optimize("td-amsgrad", 0.5, 2.0, steps=50))  # deterministic
+    assert not torch.equal(trajectory, optimize("td-amsgrad", 0.5, 20.0, steps=50))  # k_dof is used
+    # a tiny lr cannot leave the local minimum next to the start
+    assert torch.linalg.vector_norm(optimize("adam", 1e-3, None, 200)[-1] - torch.tensor(START)) < 0.1
+
+
+def test_rastrigin_and_its_gradient() -> None:
+    assert float(rastrigin(torch.zeros(2, dtype=torch.float64))) == 0.0
+    assert float(rastrigin(torch.tensor(START, dtype=torch.float64))) == pytest.approx(34.0)
+    points = torch.randn(20, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 3
+    points.requires_grad_(True)
+    rastrigin(points).sum().backward()
+    assert torch.allclose(rastrigin_grad(points.detach()), points.grad)
+
+
+def test_display_name_and_markdown_table() -> None:
+    assert [display_name(name) for name in PRESETS] == ["Adam", "AMSGrad", "d-AmsGrad", "t-Adam", "t-AmsGrad", "td-AmsGrad"]
+    assert display_name("td-amsgrad(beta3=0.999)") == "td-AmsGrad(beta3=0.999)"
+    table = markdown_table(pd.DataFrame({"a": [1.23456, 2.0], "b": ["x", "y"]}))
+    assert table == "| a | b |\n|---|---|\n| 1.235 | x |\n| 2 | y |\n"
