@@ -19,7 +19,8 @@ and picks the path.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -128,6 +129,27 @@ def _scalar(value: float, device: torch.device) -> float | Tensor:
     return torch.tensor(value, dtype=torch.float64) if device.type == "cpu" else value
 
 
+_DENORMAL = torch.tensor(1e-40, dtype=torch.float32)
+
+
+@contextmanager
+def _denormals_as_zero(device: torch.device) -> Iterator[None]:
+    """Treat denormal floats as zero on the CPU for a block, unless the caller already does.
+
+    Where a unit is dead its gradient is exactly 0 and ``m`` decays into the denormals, where it
+    stays (0.9 * 5.6e-45 rounds to itself); x86 arithmetic on denormals is about 20x slower, and
+    the t-momentum reduction reads ``m`` once more than torch's Adam does. Its result changes by
+    at most a denormal amount.
+    """
+    if device.type != "cpu" or float(_DENORMAL * 1.0) == 0.0 or not torch.set_flush_denormal(True):
+        yield
+        return
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
+
+
 def _t_momentum_weights(
     bucket: _Bucket, grads: list[Tensor], *, beta1: float, eps: float, k_dof: float
 ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
@@ -147,12 +169,13 @@ def _t_momentum_weights(
         # more in page faults than the arithmetic on the CPU
         bucket.scratch = torch.empty((2, max(bucket.numels)), dtype=acc_dtype, device=bucket.params[0].device)
     sq_dists = []
-    for g, m, v, n in zip(grads, bucket.exp_avgs, bucket.exp_avg_sqs, bucket.numels):
-        diff, ratio = bucket.scratch[0, :n], bucket.scratch[1, :n]
-        torch.sub(g, m, out=diff.view(g.shape))
-        torch.add(v, eps, out=ratio.view(g.shape))
-        torch.div(diff, ratio, out=ratio)
-        sq_dists.append(torch.dot(diff, ratio))
+    with _denormals_as_zero(bucket.params[0].device):
+        for g, m, v, n in zip(grads, bucket.exp_avgs, bucket.exp_avg_sqs, bucket.numels):
+            diff, ratio = bucket.scratch[0, :n], bucket.scratch[1, :n]
+            torch.sub(g, m, out=diff.view(g.shape))
+            torch.add(v, eps, out=ratio.view(g.shape))
+            torch.div(diff, ratio, out=ratio)
+            sq_dists.append(torch.dot(diff, ratio))
     numels = bucket.numel_tensor
     if numels is None or numels.dtype != acc_dtype:
         numels = bucket.numel_tensor = torch.tensor(bucket.numels, dtype=acc_dtype, device=bucket.params[0].device)
@@ -353,6 +376,8 @@ class DAmsGrad(Optimizer):
         :meth:`replacement_rate`; also settable later as the attribute of that name (the SB3
         callback :class:`~sb3_damsgrad.VmaxReplacementCallback` turns it on). Off by default because
         counting reads ``v`` and ``v_max`` once more per step; the counters stay on the device.
+    :param track_every: count on every this many steps only (the attribute of that name can be
+        changed later); the rates are then exact over the counted steps, at a fraction of the cost
     """
 
     def __init__(
@@ -368,6 +393,7 @@ class DAmsGrad(Optimizer):
         foreach: bool | None = None,
         fused: bool | None = None,
         track_replacements: bool = False,
+        track_every: int = 1,
     ) -> None:
         if foreach and fused:
             raise ValueError("foreach=True and fused=True cannot be set together")
@@ -382,7 +408,11 @@ class DAmsGrad(Optimizer):
             fused=fused,
         )
         validate_hyperparameters(defaults)
+        if not isinstance(track_every, int) or track_every < 1:
+            raise ValueError(f"Invalid track_every={track_every!r}: it must be an integer >= 1")
         self.track_replacements = track_replacements
+        self.track_every = track_every
+        self._steps_taken = 0
         self._cache: dict[int, tuple[tuple[int, ...], list[_Bucket]]] = {}
         self._counters: dict[Tensor, Tensor] = {}
         self._counted: dict[Tensor, int] = {}
@@ -418,6 +448,8 @@ class DAmsGrad(Optimizer):
     def __setstate__(self, state: dict[str, Any]) -> None:
         super().__setstate__(state)
         self.__dict__.setdefault("track_replacements", False)
+        self.__dict__.setdefault("track_every", 1)
+        self.__dict__.setdefault("_steps_taken", 0)
         self._cache = {}
         self._counters = {}
         self._counted = {}
@@ -558,7 +590,8 @@ class DAmsGrad(Optimizer):
                     raise RuntimeError("DAmsGrad does not support complex parameters")
             stepped.append((index, group, params, grads))
 
-        track = self.track_replacements
+        track = self.track_replacements and self._steps_taken % self.track_every == 0
+        self._steps_taken += 1
         for index, group, params, grads in stepped:
             buckets = self._buckets(index, group, params)
             beta1, beta2 = group["betas"]

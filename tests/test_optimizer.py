@@ -329,3 +329,29 @@ def test_mixed_devices_and_dtypes_in_one_group(path: str) -> None:
     for a, b in zip(params, twins):
         assert torch.equal(a, b)
     assert [c.total for c in optimizer.replacement_counts()] == [60, 40]
+
+
+def test_track_every_counts_only_those_steps() -> None:
+    p = torch.zeros(4, requires_grad=True)
+    optimizer = DAmsGrad([p], beta3=0.5, track_replacements=True, track_every=3)
+    for _ in range(7):  # steps 0, 3 and 6 are counted
+        p.grad = torch.ones(4)
+        optimizer.step()
+    assert [(c.replaced, c.total) for c in optimizer.replacement_counts()] == [(12, 12)]
+    with pytest.raises(ValueError, match="track_every"):
+        DAmsGrad([p], track_every=0)
+
+
+@pytest.mark.parametrize("flush", [False, True])
+def test_t_momentum_leaves_the_callers_denormal_setting_alone(flush: bool) -> None:
+    tiny = torch.tensor(1e-40)
+    torch.set_flush_denormal(flush)
+    try:
+        p = torch.zeros(3, requires_grad=True)
+        optimizer = DAmsGrad([p], k_dof=1.0)
+        for _ in range(3):
+            p.grad = torch.tensor([0.0, 1e-3, -1e-3])
+            optimizer.step()
+        assert (float(tiny * 1.0) == 0.0) == flush
+    finally:
+        torch.set_flush_denormal(False)

@@ -1,0 +1,785 @@
+"""End-to-end SB3 SAC training throughput (environment steps per second) with td-AmsGrad and its callbacks.
+
+Four contenders train SAC on ``InvertedPendulumBulletEnv-v0`` in one process, on the CPU, with one
+torch thread and the RL Zoo's SAC hyperparameters for the PyBullet pendulums (``hyperparams/sac.yml``:
+``net_arch=[400, 300]``, ``train_freq=8``, ``gradient_steps=8``, ``batch_size=256``, gSDE), except a
+small ``learning_starts`` so that the timed part is training:
+
+* ``sb3-adam``: SB3's defaults (torch Adam), no callback; the baseline;
+* ``td-amsgrad``: ``policy_kwargs=dict(optimizer_class=TdAmsGrad)``, no callback (replacement
+  tracking stays off);
+* ``td-amsgrad+callback``: the same plus ``[SwapOptimizerCallback(), VmaxReplacementCallback(log_freq=1000)]``,
+  the configuration of the RL Zoo YAMLs (the entropy-coefficient optimizer becomes td-AmsGrad too, and
+  every td-AmsGrad counts its v_max replacements);
+* ``sb3-adam+callback``: SB3's defaults plus ``VmaxReplacementCallback`` alone (its cost when there is
+  nothing to track).
+
+Every model is built once with the same seed and warmed up with one ``learn`` call (which also takes
+the random ``learning_starts`` steps). Then every round calls
+``model.learn(--steps, reset_num_timesteps=False, callback=...)`` once per contender, in an order
+rotated by one each round (interleaved, so load from other processes hits all contenders alike),
+timed with ``time.perf_counter``: ``fps = environment steps / seconds``. The table gives the median fps
+over rounds and, per contender, the median over rounds of its fps ratio to ``sb3-adam`` (and to
+``td-amsgrad``) *measured in the same round*. The same numbers are also given from the process's CPU
+time (``time.process_time``), which other processes on shared cores disturb much less than the wall
+clock: the targets are checked on both, the wall-clock lines being the ones the issue asks for.
+
+Run it from the repository root::
+
+    python benchmarks/sac_throughput.py                              # 5 rounds x 1000 steps
+    python benchmarks/sac_throughput.py --rounds 8 --steps 500 --output /tmp/sac_throughput.md
+    python benchmarks/sac_throughput.py --profile                    # also the per-component time breakdown
+    python benchmarks/sac_throughput.py --rounds 0 --profile --cprofile   # only the profiles
+    python benchmarks/sac_throughput.py --flush-denormal             # with torch.set_flush_denormal(True)
+
+``--flush-denormal`` sets the CPU's flush-to-zero / denormals-are-zero mode for the whole process (all
+contenders): the first moments of parameters whose gradient is zero decay into float32 denormals and
+stay there (``0.9 * 5.6e-45`` rounds back to ``5.6e-45``), and every CPU op that reads them is slow.
+
+``--profile`` times, over ``--profile-rounds`` more interleaved learn calls per contender, where the time
+of a learn call goes (rollouts, environment, callbacks, training, each optimizer's ``step``, the v_max
+replacement counting) in CPU time, by wrapping those functions with ``time.process_time`` (about a
+microsecond per call, unlike cProfile, which slows every Python call); ``--cprofile`` also prints
+cProfile's top functions of one learn call per contender.
+
+The targets checked at the end (PASS / FAIL lines):
+
+* ``td-amsgrad+callback`` fps at least 0.98x ``sb3-adam`` (the issue's target);
+* the callbacks cost under 2%: ``td-amsgrad+callback`` fps at least 0.98x ``td-amsgrad``;
+
+each on the wall clock, then on CPU time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import gc
+import hashlib
+import io
+import os
+import platform
+import pstats
+import shlex
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import pybullet_envs_gymnasium  # noqa: F401  (registers the PyBullet environments)
+import torch
+from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from torch.optim import Optimizer
+
+try:
+    import sb3_damsgrad
+except ModuleNotFoundError:  # run from a checkout where the package is not installed
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    import sb3_damsgrad
+
+from sb3_damsgrad import DAmsGrad, SwapOptimizerCallback, TdAmsGrad, VmaxReplacementCallback, agent_optimizers
+from sb3_damsgrad import optimizer as damsgrad_module
+
+ENV_ID = "InvertedPendulumBulletEnv-v0"
+BASELINE = "sb3-adam"
+TD = "td-amsgrad"
+TD_CALLBACK = "td-amsgrad+callback"
+ADAM_CALLBACK = "sb3-adam+callback"
+#: the lowest acceptable fps ratio of both targets
+TARGET_RATIO = 0.98
+#: the clocks that fps are measured on: the wall clock (the targets' own) and the process's CPU time
+CLOCKS = ("wall", "cpu")
+#: ``log_freq`` of the VmaxReplacementCallback, as in the RL Zoo YAMLs
+LOG_FREQ = 1000
+
+#: SAC hyperparameters of ``hyperparams/sac.yml`` for InvertedPendulumBulletEnv-v0 (``learning_starts`` apart)
+SAC_KWARGS: dict[str, Any] = dict(
+    learning_rate=7.3e-4,
+    buffer_size=300_000,
+    batch_size=256,
+    ent_coef="auto",
+    gamma=0.98,
+    tau=0.02,
+    train_freq=8,
+    gradient_steps=8,
+    use_sde=True,
+)
+POLICY_KWARGS: dict[str, Any] = dict(log_std_init=-3, net_arch=[400, 300], use_expln=True)
+
+
+# ---------------------------------------------------------------------------- contenders
+CallbackFactory = Callable[[], list[BaseCallback]]
+
+
+@dataclass(frozen=True)
+class Contender:
+    """One SAC configuration.
+
+    :param name: the name shown in the tables
+    :param optimizer_class: the policy's ``optimizer_class`` (``None``: SB3's default, torch Adam)
+    :param callbacks: builds the callbacks of one ``learn`` call (an empty list: no callback)
+    """
+
+    name: str
+    optimizer_class: type[Optimizer] | None
+    callbacks: CallbackFactory
+
+
+def _no_callback() -> list[BaseCallback]:
+    return []
+
+
+def _zoo_callbacks() -> list[BaseCallback]:
+    return [SwapOptimizerCallback(), VmaxReplacementCallback(log_freq=LOG_FREQ)]
+
+
+def _replacement_callback() -> list[BaseCallback]:
+    return [VmaxReplacementCallback(log_freq=LOG_FREQ)]
+
+
+def contenders() -> dict[str, Contender]:
+    """The configurations timed, by name, the baseline first.
+
+    :return: the contenders
+    """
+    listed = [
+        Contender(BASELINE, None, _no_callback),
+        Contender(TD, TdAmsGrad, _no_callback),
+        Contender(TD_CALLBACK, TdAmsGrad, _zoo_callbacks),
+        Contender(ADAM_CALLBACK, None, _replacement_callback),
+    ]
+    return {c.name: c for c in listed}
+
+
+def make_model(contender: Contender, *, learning_starts: int, seed: int) -> SAC:
+    """A SAC agent on the CPU with the RL Zoo's hyperparameters and the contender's optimizer.
+
+    :param contender: the configuration
+    :param learning_starts: random steps before the first gradient step
+    :param seed: seed of the agent and its environment
+    :return: the agent, not trained yet
+    """
+    policy_kwargs = dict(POLICY_KWARGS)
+    if contender.optimizer_class is not None:
+        policy_kwargs["optimizer_class"] = contender.optimizer_class
+    env = gym.make(ENV_ID)
+    return SAC(
+        "MlpPolicy",
+        env,
+        learning_starts=learning_starts,
+        policy_kwargs=policy_kwargs,
+        seed=seed,
+        device="cpu",
+        verbose=0,
+        **SAC_KWARGS,
+    )
+
+
+def learn(
+    model: SAC, callback: BaseCallback | list[BaseCallback] | None, steps: int, *, first: bool = False
+) -> dict[str, float]:
+    """One ``model.learn`` call, timed, with the garbage collector off.
+
+    :param model: the agent
+    :param callback: the callback(s) of the call (``None`` or ``[]``: none)
+    :param steps: environment steps to add
+    :param first: the first call of this model (resets the step counter and takes ``learning_starts``)
+    :return: environment steps per second, by clock (see :data:`CLOCKS`)
+    """
+    before = 0 if first else model.num_timesteps
+    gc.collect()
+    gc.disable()
+    try:
+        start, start_cpu = time.perf_counter(), time.process_time()
+        model.learn(steps, callback=callback or None, reset_num_timesteps=first)
+        elapsed, elapsed_cpu = time.perf_counter() - start, time.process_time() - start_cpu
+    finally:
+        gc.enable()
+    done = model.num_timesteps - before
+    return {"wall": done / elapsed, "cpu": done / elapsed_cpu}
+
+
+# ---------------------------------------------------------------------------- timing
+@dataclass
+class Throughput:
+    """Per-round results of every contender.
+
+    :param steps: environment steps per contender per round
+    :param fps: per clock (see :data:`CLOCKS`), per contender, its environment steps per second in each round
+    :param episodes: per contender, the number of episodes it finished in each round
+    """
+
+    steps: int
+    fps: dict[str, dict[str, list[float]]] = field(default_factory=dict)
+    episodes: dict[str, list[int]] = field(default_factory=dict)
+
+    @property
+    def contenders(self) -> list[str]:
+        """The contenders' names, in the order they were built."""
+        return list(self.episodes)
+
+    @property
+    def rounds(self) -> int:
+        """Number of rounds run."""
+        return len(next(iter(self.episodes.values()), []))
+
+    def add(self, contender: str, fps: dict[str, float], episodes: int) -> None:
+        """Record one round of one contender.
+
+        :param contender: the contender's name
+        :param fps: its environment steps per second, by clock
+        :param episodes: the episodes it finished
+        """
+        for clock in CLOCKS:
+            self.fps.setdefault(clock, {}).setdefault(contender, []).append(fps[clock])
+        self.episodes.setdefault(contender, []).append(episodes)
+
+    def median_fps(self, contender: str, clock: str = "wall") -> float:
+        """Median over rounds of the environment steps per second.
+
+        :param contender: the contender's name
+        :param clock: ``wall`` or ``cpu``
+        :return: steps per second
+        """
+        return statistics.median(self.fps[clock][contender])
+
+    def ratios(self, contender: str, baseline: str, clock: str = "wall") -> list[float]:
+        """Per-round ratios of a contender's fps to a baseline's in the same round (above 1: faster).
+
+        :param contender: the contender's name
+        :param baseline: the baseline's name
+        :param clock: ``wall`` or ``cpu``
+        :return: one ratio per round
+        """
+        return [f / b for f, b in zip(self.fps[clock][contender], self.fps[clock][baseline])]
+
+    def ratio(self, contender: str, baseline: str, clock: str = "wall") -> float:
+        """Median over rounds of :meth:`ratios`.
+
+        :param contender: the contender's name
+        :param baseline: the baseline's name
+        :param clock: ``wall`` or ``cpu``
+        :return: the median ratio
+        """
+        return statistics.median(self.ratios(contender, baseline, clock))
+
+
+def rotated(names: Sequence[str], shift: int) -> list[str]:
+    """The names rotated left by ``shift`` (so every name takes every position in turn).
+
+    :param names: the names in their base order
+    :param shift: how far to rotate
+    :return: the rotated list
+    """
+    k = shift % len(names)
+    return [*names[k:], *names[:k]]
+
+
+def benchmark(models: dict[str, SAC], configs: dict[str, Contender], *, rounds: int, steps: int) -> Throughput:
+    """Time every contender over interleaved rounds of ``learn`` calls.
+
+    :param models: the warmed-up agents by contender name
+    :param configs: the contenders by name
+    :param rounds: number of rounds
+    :param steps: environment steps per contender per round
+    :return: the per-round results
+    """
+    results = Throughput(steps)
+    names = list(models)
+    for index in range(rounds):
+        fps = {}
+        for name in rotated(names, index):
+            model = models[name]
+            episodes = model._episode_num
+            callbacks = configs[name].callbacks()
+            fps[name] = learn(model, callbacks, steps)
+            results.add(name, fps[name], model._episode_num - episodes)
+        line = ", ".join(f"{name} {fps[name]['wall']:.1f} ({fps[name]['cpu']:.1f})" for name in names)
+        print(f"round {index + 1}/{rounds} fps wall (cpu): {line}", flush=True)
+    return results
+
+
+# ---------------------------------------------------------------------------- profiling
+class Clock:
+    """CPU seconds (of the process) and calls accumulated per key by :meth:`wrap`-ped functions."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+
+    def add(self, key: str, seconds: float) -> None:
+        """Add one call's time.
+
+        :param key: what was timed
+        :param seconds: its duration
+        """
+        self.seconds[key] = self.seconds.get(key, 0.0) + seconds
+        self.calls[key] = self.calls.get(key, 0) + 1
+
+    def wrap(self, key: str, function: Callable[..., Any]) -> Callable[..., Any]:
+        """A function that calls ``function`` and adds its time to ``key``.
+
+        :param key: what is timed
+        :param function: the function to time
+        :return: the timed function
+        """
+        clock = time.process_time
+
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            start = clock()
+            try:
+                return function(*args, **kwargs)
+            finally:
+                self.add(key, clock() - start)
+
+        return timed
+
+
+#: rows of the breakdown, in order: (key, label); nested rows are indented and included in the row above
+BREAKDOWN_ROWS: tuple[tuple[str, str], ...] = (
+    ("learn", "learn() total"),
+    ("collect_rollouts", "collect_rollouts"),
+    ("sample_action", "&nbsp;&nbsp;policy action (_sample_action)"),
+    ("env.step", "&nbsp;&nbsp;env.step"),
+    ("callback.step", "&nbsp;&nbsp;callbacks: update_locals + on_step"),
+    ("record", "&nbsp;&nbsp;&nbsp;&nbsp;VmaxReplacementCallback.record"),
+    ("train", "train"),
+    ("optimizers", "&nbsp;&nbsp;optimizer.step, all"),
+    ("actor.optimizer", "&nbsp;&nbsp;&nbsp;&nbsp;actor.optimizer.step"),
+    ("critic.optimizer", "&nbsp;&nbsp;&nbsp;&nbsp;critic.optimizer.step"),
+    ("ent_coef_optimizer", "&nbsp;&nbsp;&nbsp;&nbsp;ent_coef_optimizer.step"),
+    ("count", "&nbsp;&nbsp;&nbsp;&nbsp;of which _count_replacements"),
+    ("callback.start_end", "callbacks: on_training_start + on_training_end"),
+)
+OPTIMIZER_KEYS = ("actor.optimizer", "critic.optimizer", "ent_coef_optimizer")
+
+
+def _set_attribute(target: object, name: str, value: Any, undo: list[Callable[[], None]]) -> None:
+    """Set an attribute and remember how to restore it.
+
+    :param target: the object (or module)
+    :param name: the attribute
+    :param value: its new value
+    :param undo: where the restoring function is appended
+    """
+    had = name in vars(target)
+    old = vars(target).get(name)
+
+    def restore() -> None:
+        if had:
+            setattr(target, name, old)
+        else:
+            delattr(target, name)
+
+    setattr(target, name, value)
+    undo.append(restore)
+
+
+def instrument(model: SAC, callback: BaseCallback, clock: Clock) -> Callable[[], None]:
+    """Time the parts of ``model.learn`` into ``clock`` (instance attributes shadow the methods).
+
+    :param model: the agent, after its first ``learn`` (so that its optimizers are final)
+    :param callback: the callback that the ``learn`` call gets (a :class:`CallbackList` or :class:`ConvertCallback`)
+    :param clock: where the times go
+    :return: a function that removes the instrumentation
+    """
+    undo: list[Callable[[], None]] = []
+    _set_attribute(model, "collect_rollouts", clock.wrap("collect_rollouts", model.collect_rollouts), undo)
+    _set_attribute(model, "train", clock.wrap("train", model.train), undo)
+    _set_attribute(model, "_sample_action", clock.wrap("sample_action", model._sample_action), undo)
+    _set_attribute(model.env, "step", clock.wrap("env.step", model.env.step), undo)
+    for name, opt in agent_optimizers(model).items():
+        _set_attribute(opt, "step", clock.wrap(name, opt.step), undo)
+    if hasattr(damsgrad_module, "_count_replacements"):
+        counting = clock.wrap("count", damsgrad_module._count_replacements)
+        _set_attribute(damsgrad_module, "_count_replacements", counting, undo)
+    for method in ("update_locals", "on_step"):
+        _set_attribute(callback, method, clock.wrap("callback.step", getattr(callback, method)), undo)
+    for method in ("on_training_start", "on_training_end"):
+        _set_attribute(callback, method, clock.wrap("callback.start_end", getattr(callback, method)), undo)
+    children = callback.callbacks if isinstance(callback, CallbackList) else []
+    for child in children:
+        if isinstance(child, VmaxReplacementCallback):
+            _set_attribute(child, "record", clock.wrap("record", child.record), undo)
+
+    def remove() -> None:
+        for restore in reversed(undo):
+            restore()
+
+    return remove
+
+
+def profile_once(model: SAC, contender: Contender, steps: int) -> dict[str, tuple[float, int]]:
+    """One instrumented ``learn`` call: CPU time and calls per breakdown key, per 1000 environment steps.
+
+    :param model: the warmed-up agent
+    :param contender: its configuration
+    :param steps: environment steps of the call
+    :return: ``{key: (milliseconds per 1000 steps, calls per 1000 steps)}``
+    """
+    callbacks = contender.callbacks()
+    # what SB3 builds from the ``callback`` argument, built here so that it can be instrumented
+    callback: BaseCallback = CallbackList(callbacks) if callbacks else ConvertCallback(None)
+    clock = Clock()
+    remove = instrument(model, callback, clock)
+    before = model.num_timesteps
+    gc.collect()
+    gc.disable()
+    try:
+        start = time.process_time()
+        model.learn(steps, callback=callback, reset_num_timesteps=False)
+        clock.add("learn", time.process_time() - start)
+    finally:
+        gc.enable()
+        remove()
+    clock.seconds["optimizers"] = sum(clock.seconds.get(key, 0.0) for key in OPTIMIZER_KEYS)
+    clock.calls["optimizers"] = sum(clock.calls.get(key, 0) for key in OPTIMIZER_KEYS)
+    scale = 1000 / (model.num_timesteps - before)
+    return {key: (1e3 * seconds * scale, round(clock.calls[key] * scale)) for key, seconds in clock.seconds.items()}
+
+
+def profile_breakdown(
+    models: dict[str, SAC], configs: dict[str, Contender], *, rounds: int, steps: int
+) -> dict[str, dict[str, tuple[float, int]]]:
+    """Median over interleaved instrumented rounds of :func:`profile_once`.
+
+    :param models: the warmed-up agents by contender name
+    :param configs: the contenders by name
+    :param rounds: number of instrumented rounds
+    :param steps: environment steps per contender per round
+    :return: per contender, ``{key: (median milliseconds per 1000 steps, calls per 1000 steps)}``
+    """
+    samples: dict[str, list[dict[str, tuple[float, int]]]] = {name: [] for name in models}
+    names = list(models)
+    for index in range(rounds):
+        for name in rotated(names, index):
+            samples[name].append(profile_once(models[name], configs[name], steps))
+        print(f"profile round {index + 1}/{rounds} done", flush=True)
+    medians: dict[str, dict[str, tuple[float, int]]] = {}
+    for name, runs in samples.items():
+        keys = {key for run in runs for key in run}
+        medians[name] = {
+            key: (statistics.median(run.get(key, (0.0, 0))[0] for run in runs), max(run.get(key, (0.0, 0))[1] for run in runs))
+            for key in keys
+        }
+    return medians
+
+
+def format_breakdown(medians: dict[str, dict[str, tuple[float, int]]], rounds: int, steps: int) -> list[str]:
+    """Markdown tables of the time breakdown, with the differences that the targets are about.
+
+    :param medians: the result of :func:`profile_breakdown`
+    :param rounds: number of instrumented rounds
+    :param steps: environment steps per call
+    :return: the tables' lines, with a heading
+    """
+    names = list(medians)
+
+    def ms(name: str, key: str) -> float:
+        return medians[name].get(key, (0.0, 0))[0]
+
+    lines = [
+        f"### where the time goes: CPU ms per 1000 environment steps (median of {rounds} instrumented rounds x {steps} steps)",
+        "",
+        "| part | " + " | ".join(names) + f" | {TD_CALLBACK} minus {TD} | {TD_CALLBACK} minus {BASELINE} |",
+        "|---|" + "---:|" * (len(names) + 2),
+    ]
+    for key, label in BREAKDOWN_ROWS:
+        if not any(key in medians[name] for name in names):
+            continue
+        cells = [f"{ms(name, key):,.1f}" if key in medians[name] else "-" for name in names]
+        deltas = [f"{ms(TD_CALLBACK, key) - ms(other, key):+,.1f}" for other in (TD, BASELINE)]
+        lines.append(f"| {label} | " + " | ".join(cells + deltas) + " |")
+    lines += [
+        "",
+        "µs per call (calls per 1000 environment steps):",
+        "",
+        "| call | " + " | ".join(names) + " |",
+        "|---|" + "---:|" * len(names),
+    ]
+    for key in (*OPTIMIZER_KEYS, "count", "callback.step", "record"):
+        cells = []
+        for name in names:
+            milliseconds, calls = medians[name].get(key, (0.0, 0))
+            cells.append(f"{1e3 * milliseconds / calls:,.1f} ({calls:,})" if calls else "-")
+        lines.append(f"| {key} | " + " | ".join(cells) + " |")
+    total = ms(BASELINE, "learn")
+    extra = ms(TD_CALLBACK, "learn") - total
+    parts = ", ".join(
+        f"{label} {ms(TD_CALLBACK, key) - ms(BASELINE, key):+.1f}"
+        for key, label in (
+            ("optimizers", "optimizer steps"),
+            ("count", "of which counting"),
+            ("callback.step", "callbacks per step"),
+            ("callback.start_end", "callbacks at start/end"),
+            ("env.step", "env.step"),
+            ("sample_action", "policy action"),
+        )
+    )
+    lines += [
+        "",
+        f"{TD_CALLBACK} takes {extra:+.1f} ms per 1000 steps more than {BASELINE} ({100 * extra / total:+.1f}% of its "
+        f"{total:,.0f} ms): {parts}",
+    ]
+    return lines
+
+
+def cprofile_tables(models: dict[str, SAC], configs: dict[str, Contender], *, steps: int, row_limit: int = 15) -> list[str]:
+    """cProfile's top functions by own time of one ``learn`` call per contender.
+
+    cProfile slows every Python call, so Python-heavy code looks more expensive than it is.
+
+    :param models: the warmed-up agents by contender name
+    :param configs: the contenders by name
+    :param steps: environment steps of each call
+    :param row_limit: functions per table
+    :return: the tables' lines
+    """
+    lines = []
+    for name, model in models.items():
+        profiler = cProfile.Profile()
+        callbacks = configs[name].callbacks()
+        profiler.enable()
+        model.learn(steps, callback=callbacks or None, reset_num_timesteps=False)
+        profiler.disable()
+        stream = io.StringIO()
+        pstats.Stats(profiler, stream=stream).sort_stats("tottime").print_stats(row_limit)
+        body = stream.getvalue().strip().splitlines()
+        start = next((i for i, line in enumerate(body) if "ncalls" in line), 0)
+        lines += [f"#### cProfile of {name} ({steps} steps), top {row_limit} by tottime", "", "```"]
+        lines += [*body[max(start - 2, 0) :], "```", ""]
+    return lines
+
+
+# ---------------------------------------------------------------------------- reporting
+def _package_version(name: str) -> str:
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return "?"
+
+
+def _cpu_affinity() -> set[int]:
+    """The CPU cores this process may run on.
+
+    :return: their indices
+    """
+    try:
+        return os.sched_getaffinity(0)
+    except (AttributeError, OSError):
+        return set(range(os.cpu_count() or 1))
+
+
+#: the modules of ``sb3_damsgrad`` that the benchmark runs (their hash goes into the report)
+MEASURED_MODULES = ("optimizer.py", "presets.py", "callbacks.py", "agents.py")
+
+
+def source_fingerprint() -> str:
+    """A short hash of the measured ``sb3_damsgrad`` modules, to tell which code state a report measured.
+
+    :return: 12 hexadecimal digits
+    """
+    digest = hashlib.sha256()
+    package = Path(sb3_damsgrad.__file__).parent
+    for name in MEASURED_MODULES:
+        path = package / name
+        digest.update(name.encode())
+        digest.update(path.read_bytes() if path.exists() else b"")
+    return digest.hexdigest()[:12]
+
+
+def machine_info(flush_denormal: bool = False) -> list[str]:
+    """Lines describing the machine and the software.
+
+    :param flush_denormal: whether ``torch.set_flush_denormal(True)`` is in effect
+    :return: markdown bullet lines
+    """
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        load = ", ".join(f"{value:.2f}" for value in os.getloadavg())
+    except OSError:
+        load = "?"
+    return [
+        f"- CPU: {cpu} ({torch.backends.cpu.get_cpu_capability()}), {len(_cpu_affinity())} usable cores, load average {load}",
+        f"- torch {torch.__version__}, Python {platform.python_version()}, {platform.system()} {platform.release()}",
+        f"- stable-baselines3 {_package_version('stable-baselines3')}, gymnasium {_package_version('gymnasium')}, "
+        f"pybullet {_package_version('pybullet')}, pybullet-envs-gymnasium {_package_version('pybullet-envs-gymnasium')}",
+        f"- sb3-damsgrad {sb3_damsgrad.__version__} (sha256 of {', '.join(MEASURED_MODULES)}: {source_fingerprint()})",
+        f"- torch threads: {torch.get_num_threads()}, dtype float32, device cpu, flush denormals: "
+        f"{'on' if flush_denormal else 'off'}",
+    ]
+
+
+def optimizer_summary(model: SAC) -> str:
+    """The agent's optimizers, and whether each counts its v_max replacements.
+
+    :param model: the agent
+    :return: e.g. ``actor TdAmsGrad (tracking), critic TdAmsGrad (tracking), ent_coef Adam``
+    """
+    parts = []
+    for name, opt in agent_optimizers(model).items():
+        label = name.removesuffix(".optimizer").removesuffix("_optimizer")
+        tracking = " (tracking)" if isinstance(opt, DAmsGrad) and opt.track_replacements else ""
+        parts.append(f"{label} {type(opt).__name__}{tracking}")
+    return ", ".join(parts)
+
+
+def format_table(results: Throughput, models: dict[str, SAC]) -> list[str]:
+    """A markdown table of the throughput results.
+
+    :param results: the per-round results
+    :param models: the agents (for their optimizers)
+    :return: the table's lines, with a heading
+    """
+    names = results.contenders
+    both = TD in names and TD_CALLBACK in names
+    lines = [
+        f"### SAC on {ENV_ID}: environment steps per second ({results.rounds} rounds x {results.steps} steps)",
+        "",
+        "wall: `time.perf_counter`; cpu: `time.process_time` of this process; ratios are medians of per-round ratios",
+        "",
+        f"| contender | median fps wall | ratio vs {BASELINE} wall | p25-p75 wall | ratio vs {TD} wall "
+        f"| median fps cpu | ratio vs {BASELINE} cpu | p25-p75 cpu | ratio vs {TD} cpu | episodes/round | optimizers |",
+        "|---|" + "---:|" * 9 + "---|",
+    ]
+    for name in names:
+        cells = [name]
+        for clock in CLOCKS:
+            ratios = sorted(results.ratios(name, BASELINE, clock))
+            q1, _, q3 = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else (ratios[0],) * 3
+            vs_td = f"{results.ratio(name, TD, clock):.3f}" if name == TD_CALLBACK and both else "-"
+            cells += [
+                f"{results.median_fps(name, clock):.1f}",
+                f"{results.ratio(name, BASELINE, clock):.3f}",
+                f"{q1:.3f}-{q3:.3f}",
+                vs_td,
+            ]
+        cells += [f"{statistics.median(results.episodes[name]):g}", optimizer_summary(models[name])]
+        lines.append("| " + " | ".join(cells) + " |")
+    for clock in CLOCKS:
+        lines += ["", f"per-round fps ratios, {clock}:", ""]
+        pairs = [(name, BASELINE) for name in names if name != BASELINE] + ([(TD_CALLBACK, TD)] if both else [])
+        for name, baseline in pairs:
+            ratios = ", ".join(f"{r:.3f}" for r in results.ratios(name, baseline, clock))
+            lines.append(f"- {name} vs {baseline}: {ratios}")
+    return lines
+
+
+def check_targets(results: Throughput) -> list[str]:
+    """PASS / FAIL lines for the throughput targets.
+
+    :param results: the per-round results
+    :return: one line per target
+    """
+    targets = [
+        (TD_CALLBACK, BASELINE, "issue target"),
+        (TD_CALLBACK, TD, "callback overhead < 2%"),
+    ]
+    lines = []
+    for clock in CLOCKS:
+        for contender, baseline, why in targets:
+            ratio = results.ratio(contender, baseline, clock)
+            verdict = "PASS" if ratio >= TARGET_RATIO else "FAIL"
+            lines.append(f"{verdict} {contender} fps >= {TARGET_RATIO:.2f}x {baseline} ({why}), {clock} clock: {ratio:.3f}x")
+    return lines
+
+
+# ---------------------------------------------------------------------------- command line
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """Parse the command line.
+
+    :param argv: the arguments (``sys.argv[1:]`` when ``None``)
+    :return: the parsed options
+    """
+    names = list(contenders())
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved timed rounds (default: 5; 0: profile only)")
+    parser.add_argument("--steps", type=int, default=1000, help="environment steps per contender per round (default: 1000)")
+    parser.add_argument(
+        "--warmup", type=int, default=500, help="environment steps of each model's first, untimed learn (default: 500)"
+    )
+    parser.add_argument("--learning-starts", type=int, default=100, help="random steps before training (default: 100)")
+    parser.add_argument(
+        "--contenders", nargs="+", choices=names, default=names, help=f"contenders to run (default: all; {BASELINE} always)"
+    )
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: 1)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of every agent and environment")
+    parser.add_argument(
+        "--flush-denormal", action="store_true", help="torch.set_flush_denormal(True) for the whole run (all contenders)"
+    )
+    parser.add_argument("--output", type=Path, default=None, help="also write the report to this markdown file")
+    parser.add_argument("--profile", action="store_true", help="also time the parts of learn() per contender")
+    parser.add_argument("--profile-rounds", type=int, default=3, help="instrumented rounds of --profile (default: 3)")
+    parser.add_argument("--cprofile", action="store_true", help="also print cProfile's top functions of one learn call")
+    args = parser.parse_args(argv)
+    for option in ("rounds", "steps", "warmup", "learning_starts", "profile_rounds", "threads"):
+        value = getattr(args, option)
+        if value < (0 if option in ("rounds", "learning_starts") else 1):
+            parser.error(f"--{option.replace('_', '-')} must be positive")
+    if args.warmup <= args.learning_starts:
+        parser.error("--warmup must exceed --learning-starts, so that the warm-up trains too")
+    if args.rounds == 0 and not (args.profile or args.cprofile):
+        parser.error("--rounds 0 needs --profile or --cprofile")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the benchmark and print (and optionally write) the report.
+
+    :param argv: the arguments (``sys.argv[1:]`` when ``None``)
+    :return: the exit status
+    """
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.set_default_dtype(torch.float32)
+    flush_denormal = bool(args.flush_denormal and torch.set_flush_denormal(True))
+    if args.flush_denormal and not flush_denormal:
+        print("note: --flush-denormal is not supported on this CPU; running without it")
+    command = "python " + shlex.join([sys.argv[0], *(sys.argv[1:] if argv is None else argv)])
+    configs = {name: c for name, c in contenders().items() if name == BASELINE or name in args.contenders}
+    report = ["## SAC training throughput", "", *machine_info(flush_denormal), f"- command: `{command}`", ""]
+    print("\n".join(report), flush=True)
+    models: dict[str, SAC] = {}
+    for name, contender in configs.items():
+        models[name] = make_model(contender, learning_starts=args.learning_starts, seed=args.seed)
+        fps = learn(models[name], contender.callbacks(), args.warmup, first=True)
+        print(f"warm-up {name}: {args.warmup} steps at {fps['wall']:.1f} fps ({fps['cpu']:.1f} on CPU time)", flush=True)
+    if args.rounds:
+        results = benchmark(models, configs, rounds=args.rounds, steps=args.steps)
+        table = ["", *format_table(results, models), ""]
+        print("\n".join(table), flush=True)
+        report += table
+        if TD in results.contenders and TD_CALLBACK in results.contenders:
+            targets = ["### targets", "", *check_targets(results), ""]
+            print("\n".join(targets), flush=True)
+            report += targets
+    if args.profile and TD in configs and TD_CALLBACK in configs:
+        medians = profile_breakdown(models, configs, rounds=args.profile_rounds, steps=args.steps)
+        lines = ["", *format_breakdown(medians, args.profile_rounds, args.steps), ""]
+        print("\n".join(lines), flush=True)
+        report += lines
+    if args.cprofile:
+        lines = cprofile_tables(models, configs, steps=args.steps)
+        print("\n".join(lines), flush=True)
+        report += lines
+    if args.output is not None:
+        args.output.write_text("\n".join(report) + "\n", encoding="utf-8")
+        print(f"report written to {args.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
