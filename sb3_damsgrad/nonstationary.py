@@ -21,11 +21,9 @@ from __future__ import annotations
 
 import argparse
 import math
-import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -35,19 +33,16 @@ from matplotlib.transforms import blended_transform_factory
 from torch import nn
 from tqdm.auto import tqdm
 
-from sb3_damsgrad.optimizer import DAmsGrad
-from sb3_damsgrad.presets import PRESETS, preset
+from sb3_damsgrad.presets import PRESETS
 from sb3_damsgrad.rastrigin import display_name, markdown_table
+from sb3_damsgrad.variants import Variant, expand_variants, parse_variant
 
 __all__ = [
     "Config",
     "RandomFunction",
-    "Variant",
     "add_arguments",
-    "expand_variants",
     "main",
     "make_network",
-    "parse_variant",
     "run",
     "summarize",
     "train",
@@ -59,70 +54,6 @@ SCALES = (1.0, 10.0, 0.1, 1.0)
 #: on a timescale of 1e5 updates, far beyond a minute-long run; 1 / (1 - 0.9992) = 1250 updates, still
 #: slower than beta2's 1000, lets v_max follow the drop within the default schedule
 EXTRA_BETA3 = (0.9992,)
-
-_VARIANT_PATTERN = re.compile(r"^\s*([A-Za-z_-]+)\s*(?:\(\s*beta3\s*=\s*([0-9.eE+-]+)\s*\))?\s*$")
-
-
-@dataclass(frozen=True)
-class Variant:
-    """An optimizer preset, optionally with its own ``beta3``.
-
-    :param name: the name used in tables and figures, e.g. ``"td-amsgrad(beta3=0.999)"``
-    :param preset: the preset name (see :data:`~sb3_damsgrad.PRESETS`)
-    :param beta3: ``beta3`` given to the preset; ``None`` keeps its default
-    """
-
-    name: str
-    preset: str
-    beta3: float | None = None
-
-    def make(self, params: Sequence[torch.Tensor], lr: float, betas: tuple[float, float]) -> DAmsGrad:
-        """The optimizer of this variant, counting ``v_max`` replacements.
-
-        :param params: the parameters
-        :param lr: learning rate
-        :param betas: ``(beta1, beta2)``
-        """
-        kwargs: dict[str, Any] = {} if self.beta3 is None else {"beta3": self.beta3}
-        return preset(self.preset)(params, lr=lr, betas=betas, track_replacements=True, **kwargs)
-
-    def hyperparameters(self, betas: tuple[float, float]) -> tuple[float, float]:
-        """The ``(beta3, k_dof)`` this variant runs with.
-
-        :param betas: ``(beta1, beta2)``, which fix ``beta3`` of the Adam presets
-        """
-        defaults = self.make([torch.zeros(1)], lr=1e-3, betas=betas).defaults
-        return float(defaults["beta3"]), float(defaults["k_dof"])
-
-
-def parse_variant(name: str) -> Variant:
-    """A variant from its name: a preset name, optionally followed by ``(beta3=VALUE)``.
-
-    :param name: e.g. ``"amsgrad"`` or ``"td-amsgrad(beta3=0.999)"``
-    """
-    match = _VARIANT_PATTERN.match(name)
-    if match is None:
-        raise ValueError(f"Cannot read variant name={name!r}: expected PRESET or PRESET(beta3=VALUE)")
-    key = match.group(1).lower().replace("_", "-")
-    preset(key)  # unknown presets fail here
-    if match.group(2) is None:
-        return Variant(key, key)
-    beta3 = float(match.group(2))
-    return Variant(f"{key}(beta3={beta3:g})", key, beta3)
-
-
-def expand_variants(names: Sequence[str], extra_beta3: Sequence[float] = ()) -> list[Variant]:
-    """The variants named, then d-AmsGrad and td-AmsGrad for each extra ``beta3``, without repeats.
-
-    :param names: variant names (see :func:`parse_variant`)
-    :param extra_beta3: ``beta3`` values to add as ``d-amsgrad(beta3=...)`` and ``td-amsgrad(beta3=...)``
-    """
-    variants: list[Variant] = []
-    for name in [*names, *(f"{base}(beta3={b:g})" for b in extra_beta3 for base in ("d-amsgrad", "td-amsgrad"))]:
-        variant = parse_variant(name)
-        if variant.name not in {v.name for v in variants}:
-            variants.append(variant)
-    return variants
 
 
 @dataclass(frozen=True)
@@ -323,6 +254,8 @@ def runs_table(variants: Sequence[Variant], seeds: Sequence[int], config: Config
     rows = []
     for variant in variants:
         beta3, k_dof = variant.hyperparameters(config.betas)
+        if beta3 is None:
+            raise ValueError(f"{variant.name} is not a DAmsGrad variant")
         rows.append(
             {
                 "variant": display_name(variant.name),

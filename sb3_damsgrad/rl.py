@@ -22,7 +22,6 @@ import json
 import math
 import os
 import platform
-import re
 import shlex
 import shutil
 import subprocess
@@ -36,76 +35,15 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-import torch
 import yaml
 
-from sb3_damsgrad.presets import preset
-from sb3_damsgrad.zoo import ENVS, TORCH_ADAM, damsgrad_hyperparams
+from sb3_damsgrad.variants import TORCH_ADAM, Variant, expand_variants
+from sb3_damsgrad.zoo import ENVS, damsgrad_hyperparams
 
 __all__ = ["Run", "RunConfig", "add_arguments", "main", "plan", "report", "run_all"]
 
 DEFAULT_VARIANTS = ("t-adam", "t-amsgrad", "td-amsgrad", TORCH_ADAM)
 PROPOSAL = "td-amsgrad"
-_VARIANT = re.compile(r"^\s*([A-Za-z_-]+)\s*(?:\(\s*beta3\s*=\s*([0-9.eE+-]+)\s*\))?\s*$")
-
-
-@dataclass(frozen=True)
-class Variant:
-    """An optimizer variant: ``torch-adam`` (SB3's default) or a preset, optionally with its own ``beta3``.
-
-    :param name: the name in tables and folders, e.g. ``"td-amsgrad(beta3=0.999)"``
-    :param preset: the preset name, or ``"torch-adam"``
-    :param beta3: ``beta3`` given to the preset; ``None`` keeps its default
-    """
-
-    name: str
-    preset: str
-    beta3: float | None = None
-
-    @classmethod
-    def parse(cls, name: str) -> Variant:
-        """A variant from ``PRESET``, ``PRESET(beta3=VALUE)`` or ``torch-adam``.
-
-        :param name: the variant's name
-        """
-        match = _VARIANT.match(name)
-        if match is None:
-            raise ValueError(f"Cannot read variant name={name!r}: expected PRESET or PRESET(beta3=VALUE)")
-        key = match.group(1).lower().replace("_", "-")
-        if key != TORCH_ADAM:
-            preset(key)  # unknown names fail here
-        if match.group(2) is None:
-            return cls(key, key)
-        if key == TORCH_ADAM:
-            raise ValueError("torch-adam has no beta3")
-        beta3 = float(match.group(2))
-        return cls(f"{key}(beta3={beta3:g})", key, beta3)
-
-    def beta3_value(self) -> float | None:
-        """The ``beta3`` this variant trains with (``None`` for torch Adam)."""
-        if self.preset == TORCH_ADAM:
-            return None
-        if self.beta3 is not None:
-            return self.beta3
-        return float(preset(self.preset)([torch.zeros(1)]).defaults["beta3"])
-
-    @property
-    def folder(self) -> str:
-        """A file-system friendly form of the name."""
-        return re.sub(r"[^A-Za-z0-9_.-]+", "_", self.name).strip("_")
-
-
-def expand_variants(names: Sequence[str], extra_beta3: Sequence[float] = ()) -> list[Variant]:
-    """The variants named, then td-AmsGrad for each extra ``beta3``, without repeats.
-
-    :param names: variant names (see :meth:`Variant.parse`)
-    :param extra_beta3: ``beta3`` values to add as ``td-amsgrad(beta3=...)``
-    """
-    variants: dict[str, Variant] = {}
-    for name in [*names, *(f"{PROPOSAL}(beta3={b:g})" for b in extra_beta3)]:
-        variant = Variant.parse(name)
-        variants.setdefault(variant.name, variant)
-    return list(variants.values())
 
 
 @dataclass(frozen=True)
@@ -219,7 +157,7 @@ def execute(run: Run, config: RunConfig, hyperparams_file: Path) -> dict[str, An
     info = {
         **{k: v for k, v in asdict(run).items() if k != "variant"},
         "variant": run.variant.name,
-        "beta3": run.variant.beta3_value(),
+        "beta3": run.variant.hyperparameters()[0],
         "command": " ".join(args),
         "wall_time_s": round(wall, 1),
         "optimizer_updates": optimizer_updates(_model_zip(folder)),
@@ -608,7 +546,7 @@ def main(args: argparse.Namespace) -> int:
         log_freq=args.log_freq,
     )
     config.output_dir.mkdir(parents=True, exist_ok=True)
-    variants = expand_variants(args.variants, args.beta3)
+    variants = expand_variants(args.variants, args.beta3, bases=(PROPOSAL,))
     runs = plan(args.algos, args.envs, variants, list(range(args.seeds)))
     backend = _dask_backend(args.scheduler) if args.backend == "dask" else None
     start = time.perf_counter()

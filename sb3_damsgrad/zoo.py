@@ -20,6 +20,7 @@ from typing import Any
 import yaml
 
 from sb3_damsgrad.presets import PRESETS
+from sb3_damsgrad.variants import TORCH_ADAM
 
 __all__ = [
     "ALGOS",
@@ -37,8 +38,6 @@ ALGOS = ("ppo", "sac", "td3", "tqc")
 ENVS = ("InvertedPendulumBulletEnv-v0", "InvertedPendulumSwingupBulletEnv-v0", "InvertedDoublePendulumBulletEnv-v0")
 #: rl_zoo3 has no tuned entry for the balance task; the swing-up of the same robot stands in
 SOURCE_ENV = {"InvertedPendulumBulletEnv-v0": "InvertedPendulumSwingupBulletEnv-v0"}
-#: the variant name of SB3's own default, torch.optim.Adam
-TORCH_ADAM = "torch-adam"
 #: every variant a YAML set can be written for
 VARIANTS = (TORCH_ADAM, *PRESETS)
 #: algorithms whose entropy coefficient has its own, hard-coded Adam

@@ -9,7 +9,8 @@ import pandas as pd
 import pytest
 
 from sb3_damsgrad.__main__ import main
-from sb3_damsgrad.nonstationary import Config, Variant, expand_variants, parse_variant
+from sb3_damsgrad.nonstationary import Config
+from sb3_damsgrad.variants import Variant, expand_variants, parse_variant
 
 STEPS_PER_PHASE = 400
 SCALES = (1.0, 10.0, 0.1, 1.0)

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 
 from sb3_damsgrad.__main__ import main
-from sb3_damsgrad.rl import Variant, expand_variants
+from sb3_damsgrad.variants import Variant, expand_variants, parse_variant
 
 TINY = ["--algos", "td3", "--envs", "InvertedPendulumBulletEnv-v0", "--seeds", "1", "--steps", "200",
         "--eval-freq", "100", "--eval-episodes", "1", "--hyperparams", "learning_starts:100", "--log-freq", "50",
@@ -17,14 +17,16 @@ TINY = ["--algos", "td3", "--envs", "InvertedPendulumBulletEnv-v0", "--seeds", "
 
 
 def test_variants_parse_presets_beta3_and_torch_adam() -> None:
-    assert Variant.parse("td-amsgrad(beta3=0.999)") == Variant("td-amsgrad(beta3=0.999)", "td-amsgrad", 0.999)
-    assert Variant.parse("torch-adam").beta3_value() is None
-    assert Variant.parse("t-adam").beta3_value() == 0.999
-    assert [v.name for v in expand_variants(["t-adam", "td-amsgrad"], [0.999, 0.999])] == [
+    assert parse_variant("td-amsgrad(beta3=0.999)") == Variant("td-amsgrad(beta3=0.999)", "td-amsgrad", 0.999)
+    assert parse_variant("torch-adam").hyperparameters() == (None, float("inf"))
+    assert parse_variant("t-adam").hyperparameters() == (0.999, 1.0)
+    assert [v.name for v in expand_variants(["t-adam", "td-amsgrad"], [0.999, 0.999], bases=("td-amsgrad",))] == [
         "t-adam", "td-amsgrad", "td-amsgrad(beta3=0.999)",
     ]  # fmt: skip
     with pytest.raises(ValueError, match="name"):
-        Variant.parse("sgd")
+        parse_variant("sgd")
+    with pytest.raises(ValueError, match="beta3"):
+        parse_variant("torch-adam(beta3=0.9)")
 
 
 def test_rl_runs_reports_and_resumes(tmp_path: Path) -> None:

@@ -1,0 +1,101 @@
+"""Optimizer variants as the experiments name them: a preset, optionally with its own ``beta3``.
+
+``"td-amsgrad"``, ``"t-adam(beta3=0.9995)"``, and ``"torch-adam"`` (SB3's default optimizer, for
+the RL benchmark) are variant names; :func:`expand_variants` adds a ``beta3`` sweep.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from sb3_damsgrad.optimizer import DAmsGrad
+from sb3_damsgrad.presets import preset
+
+__all__ = ["TORCH_ADAM", "Variant", "expand_variants", "parse_variant"]
+
+#: the variant name of SB3's own default optimizer, torch.optim.Adam
+TORCH_ADAM = "torch-adam"
+
+_PATTERN = re.compile(r"^\s*([A-Za-z_-]+)\s*(?:\(\s*beta3\s*=\s*([0-9.eE+-]+)\s*\))?\s*$")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """An optimizer preset, optionally with its own ``beta3``; or torch's Adam.
+
+    :param name: the name used in tables and figures, e.g. ``"td-amsgrad(beta3=0.999)"``
+    :param preset: the preset name (see :data:`~sb3_damsgrad.PRESETS`), or ``"torch-adam"``
+    :param beta3: ``beta3`` given to the preset; ``None`` keeps its default
+    """
+
+    name: str
+    preset: str
+    beta3: float | None = None
+
+    def make(self, params: Sequence[torch.Tensor], lr: float, betas: tuple[float, float]) -> DAmsGrad:
+        """The optimizer of this variant, counting ``v_max`` replacements.
+
+        :param params: the parameters
+        :param lr: learning rate
+        :param betas: ``(beta1, beta2)``
+        """
+        if self.preset == TORCH_ADAM:
+            raise ValueError("torch-adam is SB3's default optimizer, not a DAmsGrad preset")
+        kwargs: dict[str, Any] = {} if self.beta3 is None else {"beta3": self.beta3}
+        return preset(self.preset)(params, lr=lr, betas=betas, track_replacements=True, **kwargs)
+
+    def hyperparameters(self, betas: tuple[float, float] = (0.9, 0.999)) -> tuple[float | None, float]:
+        """The ``(beta3, k_dof)`` this variant runs with (``beta3`` is ``None`` for torch Adam).
+
+        :param betas: ``(beta1, beta2)``, which fix ``beta3`` of the Adam presets
+        """
+        if self.preset == TORCH_ADAM:
+            return None, float("inf")
+        defaults = self.make([torch.zeros(1)], lr=1e-3, betas=betas).defaults
+        return float(defaults["beta3"]), float(defaults["k_dof"])
+
+    @property
+    def folder(self) -> str:
+        """A file-system friendly form of the name."""
+        return re.sub(r"[^A-Za-z0-9_.-]+", "_", self.name).strip("_")
+
+
+def parse_variant(name: str) -> Variant:
+    """A variant from its name: a preset name, optionally followed by ``(beta3=VALUE)``, or ``torch-adam``.
+
+    :param name: e.g. ``"amsgrad"`` or ``"td-amsgrad(beta3=0.999)"``
+    """
+    match = _PATTERN.match(name)
+    if match is None:
+        raise ValueError(f"Cannot read variant name={name!r}: expected PRESET or PRESET(beta3=VALUE)")
+    key = match.group(1).lower().replace("_", "-")
+    if key == TORCH_ADAM:
+        if match.group(2) is not None:
+            raise ValueError("torch-adam takes no beta3")
+        return Variant(key, key)
+    preset(key)  # unknown presets fail here
+    if match.group(2) is None:
+        return Variant(key, key)
+    beta3 = float(match.group(2))
+    return Variant(f"{key}(beta3={beta3:g})", key, beta3)
+
+
+def expand_variants(
+    names: Sequence[str], extra_beta3: Sequence[float] = (), bases: Sequence[str] = ("d-amsgrad", "td-amsgrad")
+) -> list[Variant]:
+    """The variants named, then each of ``bases`` for each extra ``beta3``, without repeats.
+
+    :param names: variant names (see :func:`parse_variant`)
+    :param extra_beta3: ``beta3`` values to add as ``BASE(beta3=...)``
+    :param bases: the presets the extra ``beta3`` values apply to
+    """
+    variants: dict[str, Variant] = {}
+    for name in [*names, *(f"{base}(beta3={b:g})" for b in extra_beta3 for base in bases)]:
+        variant = parse_variant(name)
+        variants.setdefault(variant.name, variant)
+    return list(variants.values())
