@@ -57,8 +57,6 @@ import cProfile
 import gc
 import hashlib
 import io
-import os
-import platform
 import pstats
 import shlex
 import statistics
@@ -82,6 +80,8 @@ try:
 except ModuleNotFoundError:  # run from a checkout where the package is not installed
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     import sb3_damsgrad
+
+from machine import system_lines  # benchmarks/ is on sys.path when a script in it runs
 
 from sb3_damsgrad import DAmsGrad, SwapOptimizerCallback, TdAmsGrad, VmaxReplacementCallback, agent_optimizers
 from sb3_damsgrad import optimizer as damsgrad_module
@@ -565,17 +565,6 @@ def _package_version(name: str) -> str:
         return "?"
 
 
-def _cpu_affinity() -> set[int]:
-    """The CPU cores this process may run on.
-
-    :return: their indices
-    """
-    try:
-        return os.sched_getaffinity(0)
-    except (AttributeError, OSError):
-        return set(range(os.cpu_count() or 1))
-
-
 #: the modules of ``sb3_damsgrad`` that the benchmark runs (their hash goes into the report)
 MEASURED_MODULES = ("optimizer.py", "presets.py", "callbacks.py", "agents.py")
 
@@ -600,21 +589,8 @@ def machine_info(flush_denormal: bool = False) -> list[str]:
     :param flush_denormal: whether ``torch.set_flush_denormal(True)`` is in effect
     :return: markdown bullet lines
     """
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        load = ", ".join(f"{value:.2f}" for value in os.getloadavg())
-    except OSError:
-        load = "?"
     return [
-        f"- CPU: {cpu} ({torch.backends.cpu.get_cpu_capability()}), {len(_cpu_affinity())} usable cores, load average {load}",
-        f"- torch {torch.__version__}, Python {platform.python_version()}, {platform.system()} {platform.release()}",
+        *system_lines(with_load=True),
         f"- stable-baselines3 {_package_version('stable-baselines3')}, gymnasium {_package_version('gymnasium')}, "
         f"pybullet {_package_version('pybullet')}, pybullet-envs-gymnasium {_package_version('pybullet-envs-gymnasium')}",
         f"- sb3-damsgrad {sb3_damsgrad.__version__} (sha256 of {', '.join(MEASURED_MODULES)}: {source_fingerprint()})",

@@ -27,8 +27,6 @@ import argparse
 import gc
 import itertools
 import math
-import os
-import platform
 import random
 import statistics
 import sys
@@ -38,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+from machine import system_lines  # benchmarks/ is on sys.path when a script in it runs
 from torch.optim import Adam, Optimizer
 
 try:
@@ -310,33 +309,10 @@ def machine_info(device: torch.device) -> list[str]:
     :param device: the benchmarked device
     :return: markdown bullet lines
     """
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    lines = [
-        f"- CPU: {cpu} ({torch.backends.cpu.get_cpu_capability()}), {len(_cpu_affinity())} usable cores",
-        f"- torch {torch.__version__}, Python {platform.python_version()}, {platform.system()} {platform.release()}",
-        f"- torch threads: {torch.get_num_threads()}, dtype float32, device {device}",
-    ]
+    lines = [*system_lines(), f"- torch threads: {torch.get_num_threads()}, dtype float32, device {device}"]
     if device.type == "cuda":
         lines.append(f"- GPU: {torch.cuda.get_device_name(device)}, CUDA {torch.version.cuda}")
     return lines
-
-
-def _cpu_affinity() -> set[int]:
-    """The CPU cores this process may run on.
-
-    :return: their indices
-    """
-    try:
-        return os.sched_getaffinity(0)
-    except (AttributeError, OSError):
-        return set(range(os.cpu_count() or 1))
 
 
 def format_table(timings: Timings) -> list[str]:
