@@ -91,6 +91,9 @@ BASELINE = "sb3-adam"
 TD = "td-amsgrad"
 TD_CALLBACK = "td-amsgrad+callback"
 ADAM_CALLBACK = "sb3-adam+callback"
+#: td-AmsGrad with the replacement callback alone: counting changes no number of the optimizer (unlike
+#: swapping the entropy optimizer), so the ratio to ``td-amsgrad`` is the callback's own cost
+TD_VMAX_CALLBACK = "td-amsgrad+vmax-callback"
 #: the lowest acceptable fps ratio of both targets
 TARGET_RATIO = 0.98
 #: the clocks that fps are measured on: the wall clock (the targets' own) and the process's CPU time
@@ -153,6 +156,7 @@ def contenders() -> dict[str, Contender]:
         Contender(TD, TdAmsGrad, _no_callback),
         Contender(TD_CALLBACK, TdAmsGrad, _zoo_callbacks),
         Contender(ADAM_CALLBACK, None, _replacement_callback),
+        Contender(TD_VMAX_CALLBACK, TdAmsGrad, _replacement_callback),
     ]
     return {c.name: c for c in listed}
 
@@ -636,7 +640,7 @@ def format_table(results: Throughput, models: dict[str, SAC]) -> list[str]:
         for clock in CLOCKS:
             ratios = sorted(results.ratios(name, BASELINE, clock))
             q1, _, q3 = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else (ratios[0],) * 3
-            vs_td = f"{results.ratio(name, TD, clock):.3f}" if name == TD_CALLBACK and both else "-"
+            vs_td = f"{results.ratio(name, TD, clock):.3f}" if name in (TD_CALLBACK, TD_VMAX_CALLBACK) and TD in names else "-"
             cells += [
                 f"{results.median_fps(name, clock):.1f}",
                 f"{results.ratio(name, BASELINE, clock):.3f}",
@@ -663,10 +667,13 @@ def check_targets(results: Throughput) -> list[str]:
     targets = [
         (TD_CALLBACK, BASELINE, "issue target"),
         (TD_CALLBACK, TD, "callback overhead < 2%"),
+        (TD_VMAX_CALLBACK, TD, "VmaxReplacementCallback alone < 2%"),
     ]
     lines = []
     for clock in CLOCKS:
         for contender, baseline, why in targets:
+            if contender not in results.contenders or baseline not in results.contenders:
+                continue
             ratio = results.ratio(contender, baseline, clock)
             verdict = "PASS" if ratio >= TARGET_RATIO else "FAIL"
             lines.append(f"{verdict} {contender} fps >= {TARGET_RATIO:.2f}x {baseline} ({why}), {clock} clock: {ratio:.3f}x")
