@@ -247,6 +247,10 @@ def run_all(runs: Sequence[Run], config: RunConfig, jobs: int = 1, backend: Back
 
 
 # ---------------------------------------------------------------------------------------------- report
+def _finished(runs: Sequence[Run], config: RunConfig) -> list[Run]:
+    return [run for run in runs if run.done(config)]
+
+
 def load_curves(config: RunConfig, runs: Sequence[Run]) -> pd.DataFrame:
     """Evaluation returns of every finished run: one row per (run, evaluation).
 
@@ -254,9 +258,7 @@ def load_curves(config: RunConfig, runs: Sequence[Run]) -> pd.DataFrame:
     :param runs: the runs
     """
     rows = []
-    for run in runs:
-        if not run.done(config):
-            continue
+    for run in _finished(runs, config):
         for npz in run.folder(config).glob("logs/*/*/evaluations.npz"):
             data = np.load(npz)
             for timestep, returns in zip(data["timesteps"], data["results"]):
@@ -273,9 +275,7 @@ def load_replacement_rates(config: RunConfig, runs: Sequence[Run]) -> pd.DataFra
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     rows = []
-    for run in runs:
-        if not run.done(config):
-            continue
+    for run in _finished(runs, config):
         for events in run.folder(config).glob("tb/**/events.out.tfevents.*"):
             accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
             accumulator.Reload()
