@@ -17,7 +17,7 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from sb3_damsgrad import __version__, nonstationary, rastrigin, rl
+from sb3_damsgrad import __version__, latent, nonstationary, rastrigin, rl
 
 __all__ = ["SUBCOMMANDS", "Subcommand", "build_parser", "main"]
 
@@ -50,6 +50,12 @@ SUBCOMMANDS: list[Subcommand] = [
         "regression whose target scale jumps during training: loss and v_max replacement rate per optimizer",
         nonstationary.add_arguments,
         nonstationary.main,
+    ),
+    Subcommand(
+        "latent",
+        "learn the latent dynamics of CPG hexapod walking (q-VAE, paper Fig. 4): 1-step and T-step prediction errors",
+        latent.add_arguments,
+        latent.main,
     ),
     Subcommand(
         "rl",

@@ -306,7 +306,16 @@ def final_scores(curves: pd.DataFrame, last: int = 1) -> pd.DataFrame:
     return tail.groupby(["algo", "env", "variant", "seed"], as_index=False)["return"].mean()
 
 
-def _interval(score_dict: dict[str, np.ndarray], func: Callable[[np.ndarray], np.ndarray], reps: int, seed: int) -> Any:
+def interval_estimates(score_dict: dict[str, Any], func: Callable[..., np.ndarray], reps: int, seed: int) -> Any:
+    """rliable's point estimates and 95% stratified-bootstrap CIs of ``func`` for each entry of ``score_dict``.
+
+    :param score_dict: name -> scores of shape ``(runs, tasks)`` (or a pair of them, for ``func``
+        such as rliable's ``probability_of_improvement``)
+    :param func: the aggregate, from scores to a vector of estimates
+    :param reps: bootstrap replications
+    :param seed: seed of the bootstrap
+    :return: ``(points, intervals)``, dictionaries keyed like ``score_dict``
+    """
     from rliable import library as rly
 
     return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=np.random.RandomState(seed))
@@ -326,8 +335,8 @@ def score_table(finals: pd.DataFrame, infos: Sequence[dict[str, Any]], reps: int
     rows = []
     for (algo, env), task in finals.groupby(["algo", "env"]):
         scores = {v: g["return"].to_numpy()[:, None] for v, g in task.groupby("variant")}
-        means, mean_ci = _interval(scores, lambda x: np.array([metrics.aggregate_mean(x)]), reps, seed)
-        iqms, iqm_ci = _interval(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps, seed)
+        means, mean_ci = interval_estimates(scores, lambda x: np.array([metrics.aggregate_mean(x)]), reps, seed)
+        iqms, iqm_ci = interval_estimates(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps, seed)
         for variant in scores:
             these = updates[(updates["algo"] == algo) & (updates["env"] == env) & (updates["variant"] == variant)]
             beta3 = these["beta3"].dropna()
@@ -370,7 +379,7 @@ def improvement_table(finals: pd.DataFrame, proposal: str = PROPOSAL, reps: int 
         pairs = {f"{proposal},{v}": (scores[proposal], s) for v, s in scores.items() if v != proposal}
         if not pairs:
             continue
-        points, intervals = _interval(pairs, metrics.probability_of_improvement, reps, seed)  # type: ignore[arg-type]
+        points, intervals = interval_estimates(pairs, metrics.probability_of_improvement, reps, seed)
         for pair, point in points.items():
             rows.append(
                 {
@@ -407,7 +416,7 @@ def plot(curves: pd.DataFrame, rates: pd.DataFrame, path: Path, reps: int = 2000
     for column, (algo, env) in enumerate(tasks):
         frames, scores = _score_matrix(curves[(curves["algo"] == algo) & (curves["env"] == env)])
         iqm = lambda x: np.array([metrics.aggregate_iqm(x[:, i]) for i in range(x.shape[1])])  # noqa: E731
-        points, intervals = _interval(scores, iqm, reps, seed)
+        points, intervals = interval_estimates(scores, iqm, reps, seed)
         ax = axes[0, column]
         for variant in variants:
             if variant in points:

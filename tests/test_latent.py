@@ -1,0 +1,181 @@
+"""The ``latent`` experiment: CPG data, the model's errors, and the CLI in a tiny configuration."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from sb3_damsgrad.__main__ import main
+from sb3_damsgrad.latent import (
+    GAITS,
+    METRICS,
+    Config,
+    DataConfig,
+    LatentDynamics,
+    cpg_trajectories,
+    evaluate,
+    make_dataset,
+    run_all,
+    windows,
+)
+from sb3_damsgrad.variants import parse_variant
+
+UPDATES = 120
+TINY = [
+    "latent",
+    "--variants", "t-adam", "t-amsgrad", "td-amsgrad",
+    "--beta3", "0.995",
+    "--betas", "0.9", "0.99",
+    "--seeds", "0", "1",
+    "--updates", str(UPDATES),
+    "--eval-every", "60",
+    "--log-every", "20",
+    "--hidden", "16",
+    "--layers", "2",
+    "--latent-dim", "4",
+    "--train-trajectories", "8",
+    "--test-trajectories", "3",
+    "--length", "24",
+    "--horizon", "5",
+    "--bootstrap-reps", "200",
+    "--no-progress",
+]  # fmt: skip
+VARIANTS = ["t-adam", "t-amsgrad", "td-amsgrad", "td-amsgrad(beta3=0.995)"]
+TINY_DATA = DataConfig(train_trajectories=4, test_trajectories=2, length=16)
+TINY_CONFIG = Config(data=TINY_DATA, updates=30, hidden=8, layers=1, latent_dim=3, log_every=10, eval_every=15, horizon=4)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    output = tmp_path_factory.mktemp("latent")
+    assert main([*TINY, "--output-dir", str(output)]) == 0
+    return output
+
+
+def test_writes_runs_curves_tables_figure_and_report(tiny_run: Path) -> None:
+    runs = pd.read_csv(tiny_run / "runs.csv")
+    assert runs[["variant", "seed"]].values.tolist() == [[v, s] for v in VARIANTS for s in (0, 1)]
+    errors = runs[[name for name, _ in METRICS]].to_numpy()
+    assert np.isfinite(errors).all() and (errors > 0).all()
+    assert (runs["updates"] == UPDATES).all()
+
+    curves = pd.read_csv(tiny_run / "curves.csv")
+    assert len(curves) == len(runs) * UPDATES // 20
+    assert curves["replacement_rate"].between(0, 1).all()
+    evaluated = curves.dropna(subset=["state_1step"])
+    assert evaluated["step"].unique().tolist() == [60, 120]
+    # the run's row holds its last evaluation
+    last = evaluated[evaluated["step"] == UPDATES].reset_index(drop=True)
+    assert last["state_Tstep"].to_numpy() == pytest.approx(runs["state_Tstep"].to_numpy())
+
+    summary = pd.read_csv(tiny_run / "summary.csv")
+    assert len(summary) == len(VARIANTS) * len(METRICS)
+    assert (summary["ci_low"] <= summary["mean"] + 1e-12).all() and (summary["mean"] <= summary["ci_high"] + 1e-12).all()
+    improvement = pd.read_csv(tiny_run / "probability_of_improvement.csv")
+    assert len(improvement) == (len(VARIANTS) - 1) * len(METRICS)
+    assert improvement["probability"].between(0, 1).all()
+
+    assert (tiny_run / "latent.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (tiny_run / "latent.md").read_text()
+    # the updates of each run stated next to each beta3 timescale: 1/(1-0.995) = 200
+    assert f"| td-AmsGrad(beta3=0.995) | 0.995 | 200 | 1 | {UPDATES} | 2 |" in report
+    assert f"| t-AmsGrad | 1 | inf | 1 | {UPDATES} | 2 |" in report
+    assert "| td-AmsGrad better than td-AmsGrad(beta3=0.995) |" in report
+
+
+def test_replacement_rates_follow_beta3(tiny_run: Path) -> None:
+    rates = pd.read_csv(tiny_run / "curves.csv").groupby("variant")["replacement_rate"]
+    assert (rates.min()["t-adam"], rates.max()["t-adam"]) == (1.0, 1.0)  # beta3 = beta2: v_max is v
+    # beta3 between beta2 and 1: v_max decays, so v replaces it more often than AMSGrad's
+    assert rates.mean()["t-amsgrad"] < rates.mean()["td-amsgrad(beta3=0.995)"] < 1.0
+
+
+def test_without_the_proposal_no_comparison(tmp_path: Path) -> None:
+    args = [*TINY, "--variants", "t-adam", "t-amsgrad", "--beta3", "--seeds", "0", "--updates", "20", "--eval-every", "20"]
+    assert main([*args, "--output-dir", str(tmp_path)]) == 0
+    improvement = pd.read_csv(tmp_path / "probability_of_improvement.csv")
+    assert improvement.empty and "probability" in improvement.columns
+    assert "predicts better" not in (tmp_path / "latent.md").read_text()
+
+
+def test_cpg_legs_settle_into_the_gait() -> None:
+    config = replace(TINY_DATA, length=200, phase_noise=0.0, observation_noise=0.0, frequency_jitter=0.0)
+    states, gaits = cpg_trajectories(12, config, np.random.default_rng(0))
+    assert states.shape == (12, 200, 18) and set(gaits) <= set(GAITS)
+    for trajectory, gait in zip(states, gaits):
+        # left coxa angles (joints 0, 3, 6), second half: the coupling has pulled the legs into the pattern
+        coxa = trajectory[100:, [0, 3, 6]]
+        phases = np.asarray(GAITS[gait][1][:3])
+        for a in range(3):
+            for b in range(a + 1, 3):
+                expected = np.cos(2 * np.pi * (phases[a] - phases[b]))
+                assert np.corrcoef(coxa[:, a], coxa[:, b])[0, 1] == pytest.approx(expected, abs=0.05)
+
+
+def test_dataset_is_seeded_standardized_and_held_out() -> None:
+    train, test = make_dataset(TINY_DATA)
+    again, test_again = make_dataset(TINY_DATA)
+    assert np.array_equal(train, again) and np.array_equal(test, test_again)
+    flat = train.reshape(-1, train.shape[-1])
+    assert flat.mean(axis=0) == pytest.approx(np.zeros(18), abs=1e-5)
+    assert flat.std(axis=0) == pytest.approx(np.ones(18), abs=1e-4)
+    # more training trajectories leave the held-out trajectories as they are, up to the standardization
+    _, test_more = make_dataset(replace(TINY_DATA, train_trajectories=9))
+    for joint in range(18):
+        assert np.corrcoef(test[..., joint].ravel(), test_more[..., joint].ravel())[0, 1] == pytest.approx(1.0, abs=1e-6)
+    assert not np.array_equal(make_dataset(replace(TINY_DATA, seed=1))[1], test)
+
+
+def test_evaluate_windows_and_one_step_horizon() -> None:
+    trajectories = torch.from_numpy(make_dataset(TINY_DATA)[1])
+    cut = windows(trajectories, 5)
+    assert cut.shape == (2 * 3, 6, 18)  # 16 states: windows start at 0, 5, 10
+    # grouped by start: every trajectory's first window, then every second window, ...
+    assert torch.equal(cut[1], trajectories[1, :6]) and torch.equal(cut[2, 0], trajectories[0, 5])
+    assert torch.equal(cut[5, -1], trajectories[1, 15])
+    torch.manual_seed(0)
+    model = LatentDynamics(18, 3, hidden=8, layers=1).eval()
+    one = evaluate(model, trajectories, horizon=1)
+    assert one["state_Tstep"] == pytest.approx(one["state_1step"])
+    assert one["latent_Tstep"] == pytest.approx(one["latent_1step"])
+    with pytest.raises(ValueError, match="horizon"):
+        windows(trajectories, 16)
+
+
+def test_loss_trains_the_encoder_through_the_bootstrapped_target() -> None:
+    torch.manual_seed(0)
+    model = LatentDynamics(18, 3, hidden=8, layers=1)
+    x, x_next = torch.randn(2, 5, 18).unbind(0)
+    model.loss(x, x_next, kl_weight=0.0, latent_weight=1.0).backward()
+    with_target = [p.grad.clone() for p in model.encoder.parameters()]  # type: ignore[union-attr]
+    model.zero_grad()
+    # the same batch with the next states' encoding out of the loss: only the decoder's term is left
+    model.loss(x, x_next, kl_weight=0.0, latent_weight=0.0).backward()
+    without = [p.grad for p in model.encoder.parameters()]
+    assert any(not torch.allclose(a, b) for a, b in zip(with_target, without))  # type: ignore[arg-type]
+
+
+def test_parallel_runs_equal_serial_runs() -> None:
+    variants = [parse_variant("t-amsgrad"), parse_variant("td-amsgrad(beta3=0.99)")]
+    serial, serial_curves = run_all(variants, [3], TINY_CONFIG, jobs=1)
+    parallel, parallel_curves = run_all(variants, [3], TINY_CONFIG, jobs=2)
+    pd.testing.assert_frame_equal(serial.drop(columns="wall_s"), parallel.drop(columns="wall_s"))
+    pd.testing.assert_frame_equal(serial_curves, parallel_curves)
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="horizon"):
+        Config(data=TINY_DATA, horizon=16)
+    with pytest.raises(ValueError, match="updates"):
+        Config(updates=0)
+    with pytest.raises(ValueError, match="kl_weight"):
+        Config(kl_weight=-1.0)
+    with pytest.raises(ValueError, match="length"):
+        DataConfig(length=1)
+    with pytest.raises(ValueError, match="dt"):
+        DataConfig(dt=0.0)
