@@ -62,9 +62,9 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from sb3_damsgrad.nonstationary import make_network
-from sb3_damsgrad.rastrigin import display_name, markdown_table
-from sb3_damsgrad.rl import interval_estimates
-from sb3_damsgrad.variants import Variant, expand_variants, parse_variant
+from sb3_damsgrad.rastrigin import markdown_table
+from sb3_damsgrad.rl import improvements, interval_estimates
+from sb3_damsgrad.variants import Variant, display_name, expand_variants, parse_variant, timescale
 
 __all__ = [
     "GAITS",
@@ -468,49 +468,25 @@ def improvement_table(runs: pd.DataFrame, proposal: str = PROPOSAL, reps: int = 
     :param reps: bootstrap replications
     :param seed: seed of the bootstrap
     """
-    from rliable import metrics
-
-    rows: list[dict[str, Any]] = []
-    columns = ["comparison", "metric", "probability", "ci_low", "ci_high"]
-    if proposal not in set(runs["variant"]):
-        return pd.DataFrame(rows, columns=columns)
+    rows = []
     for column, _ in METRICS:
         # rliable's probability of improvement is P(X > Y): lower errors are better, so negate them
         scores = {name: -group.sort_values("seed")[column].to_numpy()[:, None] for name, group in runs.groupby("variant")}
-        pairs = {f"{proposal},{name}": (scores[proposal], s) for name, s in scores.items() if name != proposal}
-        if not pairs:
-            continue
-        points, intervals = interval_estimates(pairs, metrics.probability_of_improvement, reps, seed)
-        for pair, point in points.items():
-            low, high = np.asarray(intervals[pair]).ravel()
+        for other, probability, low, high in improvements(scores, proposal, reps, seed):
             rows.append(
                 {
-                    "comparison": f"{display_name(proposal)} better than {display_name(pair.split(',', 1)[1])}",
+                    "comparison": f"{display_name(proposal)} better than {display_name(other)}",
                     "metric": column,
-                    "probability": float(np.asarray(point).ravel()[0]),
-                    "ci_low": float(low),
-                    "ci_high": float(high),
+                    "probability": probability,
+                    "ci_low": low,
+                    "ci_high": high,
                 }
             )
-    return pd.DataFrame(rows, columns=columns)
+    return pd.DataFrame(rows, columns=["comparison", "metric", "probability", "ci_low", "ci_high"])
 
 
 def _variant_rows(variants: Sequence[Variant], seeds: Sequence[int], config: Config) -> pd.DataFrame:
-    rows = []
-    for variant in variants:
-        beta3, k_dof = variant.hyperparameters(config.betas)
-        if beta3 is None:
-            raise ValueError(f"{variant.name} is not a DAmsGrad variant")
-        rows.append(
-            {
-                "variant": display_name(variant.name),
-                "beta3": f"{beta3:g}",
-                "1/(1-beta3)": "inf" if beta3 == 1.0 else f"{1.0 / (1.0 - beta3):.6g}",
-                "k_dof": f"{k_dof:g}",
-                "updates per run": config.updates,
-                "runs (seeds)": len(seeds),
-            }
-        )
+    rows = [{**timescale(v, config.betas), "updates per run": config.updates, "runs (seeds)": len(seeds)} for v in variants]
     return pd.DataFrame(rows)
 
 

@@ -34,8 +34,8 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from sb3_damsgrad.presets import PRESETS
-from sb3_damsgrad.rastrigin import display_name, markdown_table
-from sb3_damsgrad.variants import Variant, expand_variants, parse_variant
+from sb3_damsgrad.rastrigin import markdown_table
+from sb3_damsgrad.variants import Variant, display_name, expand_variants, parse_variant, timescale
 
 __all__ = [
     "Config",
@@ -251,22 +251,15 @@ def runs_table(variants: Sequence[Variant], seeds: Sequence[int], config: Config
     :param seeds: the seeds each variant ran with
     :param config: the problem and schedule
     """
-    rows = []
-    for variant in variants:
-        beta3, k_dof = variant.hyperparameters(config.betas)
-        if beta3 is None:
-            raise ValueError(f"{variant.name} is not a DAmsGrad variant")
-        rows.append(
-            {
-                "variant": display_name(variant.name),
-                "beta3": f"{beta3:g}",
-                "1/(1-beta3)": "inf" if beta3 == 1.0 else f"{1.0 / (1.0 - beta3):.6g}",
-                "k_dof": f"{k_dof:g}",
-                "updates per run": config.total_steps,
-                "updates per phase": config.steps_per_phase,
-                "runs (seeds)": len(seeds),
-            }
-        )
+    rows = [
+        {
+            **timescale(variant, config.betas),
+            "updates per run": config.total_steps,
+            "updates per phase": config.steps_per_phase,
+            "runs (seeds)": len(seeds),
+        }
+        for variant in variants
+    ]
     return pd.DataFrame(rows)
 
 

@@ -36,6 +36,7 @@ from matplotlib.patches import Rectangle
 from tqdm.auto import tqdm
 
 from sb3_damsgrad.presets import PRESETS, preset
+from sb3_damsgrad.variants import display_name
 
 __all__ = [
     "START",
@@ -58,26 +59,6 @@ LR_RANGE = (1e-3, 10.0)
 K_DOF_RANGE = (0.1, 100.0)
 #: a run counts as having reached the global minimum when it ends this close to (0, 0)
 REACHED = 1e-3
-
-_DISPLAY_NAMES = {
-    "adam": "Adam",
-    "amsgrad": "AMSGrad",
-    "d-amsgrad": "d-AmsGrad",
-    "t-adam": "t-Adam",
-    "t-amsgrad": "t-AmsGrad",
-    "td-amsgrad": "td-AmsGrad",
-}
-
-
-def display_name(variant: str) -> str:
-    """The paper's spelling of a variant name (``"td-amsgrad"`` -> ``"td-AmsGrad"``); any suffix is kept.
-
-    :param variant: a preset name, optionally followed by a suffix such as ``"(beta3=0.999)"``
-    """
-    for key in sorted(_DISPLAY_NAMES, key=len, reverse=True):
-        if variant.startswith(key):
-            return _DISPLAY_NAMES[key] + variant[len(key) :]
-    return variant
 
 
 def markdown_table(frame: pd.DataFrame, float_format: str = "{:.4g}") -> str:

@@ -361,6 +361,28 @@ def score_table(finals: pd.DataFrame, infos: Sequence[dict[str, Any]], reps: int
     return pd.DataFrame(rows)
 
 
+def improvements(scores: dict[str, np.ndarray], proposal: str, reps: int, seed: int) -> list[tuple[str, float, float, float]]:
+    """P(``proposal``'s score > each other variant's), with 95% bootstrap CIs (rliable).
+
+    :param scores: variant -> scores of its runs, shape ``(runs, 1)``, runs in the same seed order
+    :param proposal: the variant compared with the others
+    :param reps: bootstrap replications
+    :param seed: seed of the bootstrap
+    :return: ``(other variant, probability, ci_low, ci_high)`` per other variant; none without ``proposal``
+    """
+    from rliable import metrics
+
+    if proposal not in scores or len(scores) < 2:
+        return []
+    pairs = {f"{proposal},{v}": (scores[proposal], s) for v, s in scores.items() if v != proposal}
+    points, intervals = interval_estimates(pairs, metrics.probability_of_improvement, reps, seed)
+    rows = []
+    for pair, point in points.items():
+        low, high = np.asarray(intervals[pair]).ravel()
+        rows.append((pair.split(",", 1)[1], float(np.asarray(point).ravel()[0]), float(low), float(high)))
+    return rows
+
+
 def improvement_table(finals: pd.DataFrame, proposal: str = PROPOSAL, reps: int = 2000, seed: int = 0) -> pd.DataFrame:
     """P(``proposal`` > each other variant) per (algo, env), with 95% bootstrap CIs (rliable).
 
@@ -369,26 +391,18 @@ def improvement_table(finals: pd.DataFrame, proposal: str = PROPOSAL, reps: int 
     :param reps: bootstrap replications
     :param seed: seed of the bootstrap
     """
-    from rliable import metrics
-
     rows = []
     for (algo, env), task in finals.groupby(["algo", "env"]):
         scores = {v: g.sort_values("seed")["return"].to_numpy()[:, None] for v, g in task.groupby("variant")}
-        if proposal not in scores:
-            continue
-        pairs = {f"{proposal},{v}": (scores[proposal], s) for v, s in scores.items() if v != proposal}
-        if not pairs:
-            continue
-        points, intervals = interval_estimates(pairs, metrics.probability_of_improvement, reps, seed)
-        for pair, point in points.items():
+        for other, probability, low, high in improvements(scores, proposal, reps, seed):
             rows.append(
                 {
                     "algo": algo,
                     "env": env,
-                    "comparison": pair.replace(",", " > "),
-                    "probability": float(np.asarray(point).ravel()[0]),
-                    "ci_low": float(np.asarray(intervals[pair]).ravel()[0]),
-                    "ci_high": float(np.asarray(intervals[pair]).ravel()[1]),
+                    "comparison": f"{proposal} > {other}",
+                    "probability": probability,
+                    "ci_low": low,
+                    "ci_high": high,
                 }
             )
     return pd.DataFrame(rows)

@@ -16,10 +16,31 @@ import torch
 from sb3_damsgrad.optimizer import DAmsGrad
 from sb3_damsgrad.presets import preset
 
-__all__ = ["TORCH_ADAM", "Variant", "expand_variants", "parse_variant"]
+__all__ = ["TORCH_ADAM", "Variant", "display_name", "expand_variants", "parse_variant", "timescale"]
 
 #: the variant name of SB3's own default optimizer, torch.optim.Adam
 TORCH_ADAM = "torch-adam"
+
+_DISPLAY_NAMES = {
+    "adam": "Adam",
+    "amsgrad": "AMSGrad",
+    "d-amsgrad": "d-AmsGrad",
+    "t-adam": "t-Adam",
+    "t-amsgrad": "t-AmsGrad",
+    "td-amsgrad": "td-AmsGrad",
+}
+
+
+def display_name(variant: str) -> str:
+    """The paper's spelling of a variant name (``"td-amsgrad"`` -> ``"td-AmsGrad"``); any suffix is kept.
+
+    :param variant: a preset name, optionally followed by a suffix such as ``"(beta3=0.999)"``
+    """
+    for key in sorted(_DISPLAY_NAMES, key=len, reverse=True):
+        if variant.startswith(key):
+            return _DISPLAY_NAMES[key] + variant[len(key) :]
+    return variant
+
 
 _PATTERN = re.compile(r"^\s*([A-Za-z_-]+)\s*(?:\(\s*beta3\s*=\s*([0-9.eE+-]+)\s*\))?\s*$")
 
@@ -99,3 +120,21 @@ def expand_variants(
         variant = parse_variant(name)
         variants.setdefault(variant.name, variant)
     return list(variants.values())
+
+
+def timescale(variant: Variant, betas: tuple[float, float] = (0.9, 0.999)) -> dict[str, str]:
+    """A report's cells for a DAmsGrad variant: its name, ``beta3``, the timescale ``1/(1-beta3)``
+    over which its ``v_max`` forgets (in optimizer updates), and ``k_dof``.
+
+    :param variant: a DAmsGrad variant (not torch Adam)
+    :param betas: ``(beta1, beta2)``, which fix ``beta3`` of the Adam presets
+    """
+    beta3, k_dof = variant.hyperparameters(betas)
+    if beta3 is None:
+        raise ValueError(f"{variant.name} is not a DAmsGrad variant")
+    return {
+        "variant": display_name(variant.name),
+        "beta3": f"{beta3:g}",
+        "1/(1-beta3)": "inf" if beta3 == 1.0 else f"{1.0 / (1.0 - beta3):.6g}",
+        "k_dof": f"{k_dof:g}",
+    }
