@@ -150,43 +150,81 @@ def _denormals_as_zero(device: torch.device) -> Iterator[None]:
         torch.set_flush_denormal(False)
 
 
+#: on the CPU, tensors with more elements than this are reduced in chunks of this size, whose
+#: temporaries stay in the core's L2 cache; the fused path also steps each of them on its own
+_CHUNK = 1 << 16
+#: on the CPU, tensors up to this size share batched ``torch._foreach_*`` reductions, where the
+#: cost of an op call outweighs that of its fresh temporaries
+_BATCHED = 1 << 12
+
+
+def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dtype: torch.dtype) -> Tensor:
+    """``sum((g - m)^2 / (v + eps))`` of each tensor, in ``acc_dtype``.
+
+    Small tensors in the accumulation dtype (all of them off the CPU) take five ``torch._foreach_*``
+    calls in all, the sum as the squared norm of ``(g - m) / sqrt(v + eps)``. The others, and
+    low-precision ones, go through two reused scratch buffers, chunk by chunk: on the CPU, fresh
+    temporaries the size of a large tensor cost more in page faults and memory traffic than the
+    arithmetic.
+    """
+    device = bucket.params[0].device
+    batched = bucket.params[0].dtype == acc_dtype
+    on_cpu = device.type == "cpu"
+    sums: list[Tensor | None] = [None] * len(grads)
+    small = [i for i, n in enumerate(bucket.numels) if batched and (n <= _BATCHED or not on_cpu)]
+    if small:
+        diffs = torch._foreach_sub([grads[i] for i in small], [bucket.exp_avgs[i] for i in small])
+        scales = torch._foreach_add([bucket.exp_avg_sqs[i] for i in small], _scalar(eps, device))
+        torch._foreach_sqrt_(scales)
+        torch._foreach_div_(diffs, scales)
+        norms = torch._foreach_norm(diffs)
+        for i, squared in zip(small, torch._foreach_mul(norms, norms)):
+            sums[i] = squared
+    chunked = [i for i in range(len(grads)) if sums[i] is None]
+    if chunked:
+        size = min(max(bucket.numels[i] for i in chunked), _CHUNK)
+        if bucket.scratch is None or bucket.scratch.dtype != acc_dtype or bucket.scratch.shape[1] < size:
+            bucket.scratch = torch.empty((2, size), dtype=acc_dtype, device=device)
+        chunk = bucket.scratch.shape[1]
+        for i in chunked:
+            g, m, v = (t.reshape(-1) for t in (grads[i], bucket.exp_avgs[i], bucket.exp_avg_sqs[i]))
+            parts = []
+            for begin in range(0, bucket.numels[i], chunk):
+                end = min(begin + chunk, bucket.numels[i])
+                diff, ratio = bucket.scratch[0, : end - begin], bucket.scratch[1, : end - begin]
+                torch.sub(g[begin:end], m[begin:end], out=diff)
+                torch.add(v[begin:end], eps, out=ratio)
+                torch.div(diff, ratio, out=ratio)
+                parts.append(torch.dot(diff, ratio))
+            sums[i] = parts[0] if len(parts) == 1 else torch.stack(parts).sum()
+    return torch.stack(cast(list[Tensor], sums))
+
+
 def _t_momentum_weights(
     bucket: _Bucket, grads: list[Tensor], *, beta1: float, eps: float, k_dof: float
-) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...]]:
+) -> tuple[tuple[Tensor, ...], Tensor]:
     """Student-t weights of t-Adam for each tensor, from ``m`` and ``v`` of the previous step.
 
     ``w = (nu + d) / (nu + sum((g - m)^2 / (v + eps)))`` with ``d = numel`` and ``nu = k_dof * d``;
     ``W <- beta1 * (W + w)`` is updated in place. One reduction per tensor, then the scalar algebra
     of all tensors at once, on the device: no host sync.
 
-    :return: ``(1 - beta_w, W_old / W_new)`` per tensor, ``beta_w = W_old / (W_old + w)``, as 0-dim
-        tensors in the parameters' dtype
+    :return: ``1 - beta_w`` per tensor as 0-dim tensors in the parameters' dtype, and ``beta_w`` of
+        all tensors as one vector in the accumulation dtype; ``beta_w = W_old / (W_old + w)``
     """
     dtype = bucket.params[0].dtype
     acc_dtype = torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
-    if bucket.scratch is None or bucket.scratch.dtype != acc_dtype:
-        # two reusable buffers the size of the largest tensor: fresh temporaries of that size cost
-        # more in page faults than the arithmetic on the CPU
-        bucket.scratch = torch.empty((2, max(bucket.numels)), dtype=acc_dtype, device=bucket.params[0].device)
-    sq_dists = []
     with _denormals_as_zero(bucket.params[0].device):
-        for g, m, v, n in zip(grads, bucket.exp_avgs, bucket.exp_avg_sqs, bucket.numels):
-            diff, ratio = bucket.scratch[0, :n], bucket.scratch[1, :n]
-            torch.sub(g, m, out=diff.view(g.shape))
-            torch.add(v, eps, out=ratio.view(g.shape))
-            torch.div(diff, ratio, out=ratio)
-            sq_dists.append(torch.dot(diff, ratio))
+        sq_dists = _squared_distances(bucket, grads, eps, acc_dtype)
     numels = bucket.numel_tensor
     if numels is None or numels.dtype != acc_dtype:
         numels = bucket.numel_tensor = torch.tensor(bucket.numels, dtype=acc_dtype, device=bucket.params[0].device)
-    weights = numels * (k_dof + 1.0) / (torch.stack(sq_dists) + numels * k_dof)
+    weights = numels * (k_dof + 1.0) / (sq_dists + numels * k_dof)
     old_totals = torch.stack(bucket.t_weights).to(acc_dtype)
     totals = old_totals + weights
-    one_minus_beta_w = (weights / totals).to(dtype)
-    new_totals = totals * beta1
-    old_over_new = (old_totals / new_totals).to(dtype)
-    torch._foreach_copy_(bucket.t_weights, new_totals.to(dtype).unbind())
-    return one_minus_beta_w.unbind(), old_over_new.unbind()
+    one_minus_beta_w = weights / totals
+    torch._foreach_copy_(bucket.t_weights, (totals * beta1).to(dtype).unbind())
+    return one_minus_beta_w.to(dtype).unbind(), old_totals / totals
 
 
 def _count_replacements(counters: list[Tensor], exp_avg_sqs: list[Tensor], max_exp_avg_sqs: list[Tensor]) -> None:
@@ -311,34 +349,56 @@ def _fused_damsgrad(
     # torch's fused AMSGrad kernel computes max(v_max, v): scaling v_max by beta3 first makes it d-AmsGrad.
     if beta3 != 1.0:
         torch._foreach_mul_(bucket.max_exp_avg_sqs, _scalar(beta3, device))
-    if not math.isinf(k_dof) and beta1 != 0.0:
-        decayed_grads = grads if weight_decay == 0 else list(torch._foreach_add(grads, params, alpha=weight_decay))
-        _, old_over_new = _t_momentum_weights(bucket, decayed_grads, beta1=beta1, eps=eps, k_dof=k_dof)
-        # The kernel applies m <- beta1 * m + (1 - beta1) * g. Moving m to
-        # m' = (beta_w / beta1) * m + (1 - beta_w / beta1) * g beforehand makes that
-        # beta_w * m + (1 - beta_w) * g; beta_w / beta1 = W_old / W_new.
-        pre_weights = torch._foreach_neg(old_over_new)
-        torch._foreach_add_(pre_weights, 1.0)
-        torch._foreach_lerp_(bucket.exp_avgs, decayed_grads, pre_weights)
-        del decayed_grads
     _increment_steps(bucket.state_steps)
-    torch._fused_adam_(
-        params,
+    kernel = dict(amsgrad=True, beta2=beta2, weight_decay=weight_decay, eps=eps, maximize=False)
+    everything = range(len(params))
+    if math.isinf(k_dof) or beta1 == 0.0:
+        _fused_adam(bucket, grads, everything, lr=lr, beta1=beta1, **kernel)
+    else:
+        decayed_grads = grads if weight_decay == 0 else list(torch._foreach_add(grads, params, alpha=weight_decay))
+        _, beta_w = _t_momentum_weights(bucket, decayed_grads, beta1=beta1, eps=eps, k_dof=k_dof)
+        alone: list[int] = []
+        if device.type == "cpu" and max(bucket.numels) > _CHUNK:
+            # A large CPU tensor steps on its own with beta_w as the kernel's beta1, which saves a pass
+            # over m. The kernel divides lr by 1 - beta_w**t; multiplying it in restores 1 - beta1**t.
+            # Reading beta_w costs no device sync on the CPU.
+            factors = beta_w.tolist()
+            for i, n in enumerate(bucket.numels):
+                # beta_w = 1 (w = 0: an infinite distance) would make that correction 0 / 0
+                if n > _CHUNK and factors[i] < 1.0:
+                    step = _get_value(bucket.state_steps[i])
+                    correction = (1.0 - factors[i] ** step) / (1.0 - beta1**step)
+                    _fused_adam(bucket, grads, [i], lr=lr * correction, beta1=factors[i], **kernel)
+                    alone.append(i)
+        rest = [i for i in everything if i not in alone] if alone else everything
+        if rest:
+            # The kernel applies m <- beta1 * m + (1 - beta1) * g. Moving m to
+            # m' = (beta_w / beta1) * m + (1 - beta_w / beta1) * g beforehand makes that
+            # beta_w * m + (1 - beta_w) * g.
+            rest_beta_w = beta_w[rest] if alone else beta_w
+            pre_weights = (1.0 - rest_beta_w / beta1).to(params[0].dtype).unbind()
+            exp_avgs = [bucket.exp_avgs[i] for i in rest] if alone else bucket.exp_avgs
+            rest_grads = [decayed_grads[i] for i in rest] if alone else decayed_grads
+            torch._foreach_lerp_(exp_avgs, rest_grads, pre_weights)
+            _fused_adam(bucket, grads, rest, lr=lr, beta1=beta1, **kernel)
+        del decayed_grads
+    if track:
+        _count_replacements(bucket.counters, bucket.exp_avg_sqs, bucket.max_exp_avg_sqs)
+
+
+def _fused_adam(bucket: _Bucket, grads: list[Tensor], indices: range | list[int], **hyperparameters: Any) -> None:
+    """torch's fused Adam kernel on the tensors of the bucket at ``indices``."""
+    lists: tuple[list[Tensor], ...] = (
+        bucket.params,
         grads,
         bucket.exp_avgs,
         bucket.exp_avg_sqs,
         bucket.max_exp_avg_sqs,
         bucket.state_steps,
-        amsgrad=True,
-        lr=lr,
-        beta1=beta1,
-        beta2=beta2,
-        weight_decay=weight_decay,
-        eps=eps,
-        maximize=False,
     )
-    if track:
-        _count_replacements(bucket.counters, bucket.exp_avg_sqs, bucket.max_exp_avg_sqs)
+    if len(indices) != len(bucket.params):
+        lists = tuple([tensors[i] for i in indices] for tensors in lists)
+    torch._fused_adam_(*lists, **hyperparameters)
 
 
 _StepFunction = Callable[..., None]

@@ -23,3 +23,16 @@ def path(request: pytest.FixtureRequest) -> str:
 @pytest.fixture(autouse=True)
 def _seed() -> None:
     torch.manual_seed(0)
+
+
+@pytest.fixture(params=["whole", "chunked"])
+def chunking(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """``chunked``: tensors above 2 elements take the scratch-buffer reduction of the t-momentum,
+    those above 4 also its chunks and the fused path's per-tensor kernel calls (the code of large
+    CPU tensors)."""
+    if request.param == "chunked":
+        import sb3_damsgrad.optimizer
+
+        monkeypatch.setattr(sb3_damsgrad.optimizer, "_CHUNK", 4)
+        monkeypatch.setattr(sb3_damsgrad.optimizer, "_BATCHED", 2)
+    return request.param

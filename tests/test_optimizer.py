@@ -40,7 +40,7 @@ def set_grads(params: list[torch.Tensor], grads: list[np.ndarray]) -> None:
 
 @pytest.mark.parametrize("k_dof", [math.inf, 1.0, 3.5])
 @pytest.mark.parametrize("weight_decay", [0.0, 0.05])
-def test_matches_reference_equations(path: str, k_dof: float, weight_decay: float) -> None:
+def test_matches_reference_equations(path: str, k_dof: float, weight_decay: float, chunking: str) -> None:
     init = [np.random.default_rng(i).normal(size=s) for i, s in enumerate(SHAPES)]
     params = [torch.tensor(x, dtype=torch.float64) for x in init]
     first, second = params[:2], params[2:]
@@ -145,7 +145,7 @@ def train(optimizer: torch.optim.Optimizer, params: list[torch.Tensor], grads: l
 
 @pytest.mark.parametrize("k_dof", [math.inf, 1.0])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
-def test_save_and_resume_is_bit_exact(path: str, k_dof: float, dtype: torch.dtype) -> None:
+def test_save_and_resume_is_bit_exact(path: str, k_dof: float, dtype: torch.dtype, chunking: str) -> None:
     stream = gradient_stream(SHAPES, 40, seed=3)
     init = [torch.randn(s).to(dtype) for s in SHAPES]
     straight = [p.clone() for p in init]
