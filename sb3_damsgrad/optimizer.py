@@ -182,7 +182,9 @@ def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dty
             sums[i] = squared
     chunked = [i for i in range(len(grads)) if sums[i] is None]
     if chunked:
-        size = min(max(bucket.numels[i] for i in chunked), _CHUNK)
+        # off the CPU a chunk is a whole tensor: there a kernel launch costs more than cache misses
+        size = max(bucket.numels[i] for i in chunked)
+        size = min(size, _CHUNK) if on_cpu else size
         if bucket.scratch is None or bucket.scratch.dtype != acc_dtype or bucket.scratch.shape[1] < size:
             bucket.scratch = torch.empty((2, size), dtype=acc_dtype, device=device)
         chunk = bucket.scratch.shape[1]
