@@ -586,7 +586,8 @@ def plot(runs: pd.DataFrame, curves: pd.DataFrame, summary: pd.DataFrame, varian
             row = summary[(summary["variant"] == variant.name) & (summary["metric"] == metric)].iloc[0]
             ax.errorbar(position, row["mean"], yerr=[[row["mean"] - row["ci_low"]], [row["ci_high"] - row["mean"]]],
                         fmt="_", markersize=22, capsize=6, color="black")  # fmt: skip
-        ax.set_xticks(range(len(variants)), [display_name(v.name).replace("(", "\n(") for v in variants], fontsize=8)
+        labels = [display_name(v.name).replace("(beta3=", "\nbeta3=").rstrip(")") for v in variants]
+        ax.set_xticks(range(len(variants)), labels, fontsize=7, rotation=30, ha="right", rotation_mode="anchor")
         ax.set_yscale("log")
         ax.set_title(f"{title} error")
         ax.grid(True, axis="y", which="both", alpha=0.3)
@@ -609,12 +610,12 @@ def plot(runs: pd.DataFrame, curves: pd.DataFrame, summary: pd.DataFrame, varian
         else:
             ax.set_yscale("log" if quantity != "loss" else "symlog")
         ax.set_xlabel("optimizer updates")
-        ax.set_title(title + " (mean over seeds)")
+        ax.set_title(title, fontsize=10)
         ax.grid(True, which="major", alpha=0.3)
     axes[1, 3].legend(fontsize=8, loc="lower left")
     figure.suptitle(
         f"Latent dynamics of CPG hexapod walking: {runs['seed'].nunique()} seeds per variant, "
-        f"{int(runs['updates'].iloc[0])} updates per run"
+        f"{int(runs['updates'].iloc[0])} updates per run; lower row: means over seeds"
     )
     figure.savefig(path, dpi=110)
 
