@@ -112,12 +112,15 @@ class _Bucket:
     exp_avg_sqs: list[Tensor]
     max_exp_avg_sqs: list[Tensor]
     state_steps: list[Tensor]
-    t_weights: list[Tensor]
+    t_weights: list[Tensor]  # views of t_weight_stack: each parameter's state["t_weight"]
+    t_weight_stack: Tensor
     numels: list[int]
     counters: list[Tensor] = field(default_factory=list)
     counted_steps: int = 0
     scratch: Tensor | None = None
     numel_tensor: Tensor | None = None
+    small: list[int] | None = None  # the tensors of the flat reduction, and their lengths on the device
+    small_lengths: Tensor | None = None
 
 
 def _scalar(value: float, device: torch.device) -> float | Tensor:
@@ -153,53 +156,53 @@ def _denormals_as_zero(device: torch.device) -> Iterator[None]:
 #: on the CPU, tensors with more elements than this are reduced in chunks of this size, whose
 #: temporaries stay in the core's L2 cache; the fused path also steps each of them on its own
 _CHUNK = 1 << 16
-#: on the CPU, tensors up to this size share batched ``torch._foreach_*`` reductions, where the
-#: cost of an op call outweighs that of its fresh temporaries
+#: tensors up to this size are reduced together, concatenated into one flat buffer: there the cost
+#: of an op call outweighs that of copying them
 _BATCHED = 1 << 12
 
 
 def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dtype: torch.dtype) -> Tensor:
-    """``sum((g - m)^2 / (v + eps))`` of each tensor, in ``acc_dtype``.
+    """``sum((g - m)^2 / (v + eps))`` of each tensor, in ``acc_dtype``, as one vector.
 
-    Small tensors in the accumulation dtype (all of them off the CPU) take five ``torch._foreach_*``
-    calls in all, the sum as the squared norm of ``(g - m) / sqrt(v + eps)``. The others, and
-    low-precision ones, go through two reused scratch buffers, chunk by chunk: on the CPU, fresh
-    temporaries the size of a large tensor cost more in page faults and memory traffic than the
-    arithmetic.
+    Small tensors are concatenated into flat buffers and reduced with one segmented sum: a handful
+    of ops whatever their number. The others go through two reused scratch buffers; on the CPU chunk
+    by chunk, since fresh temporaries the size of a large tensor cost more in page faults and memory
+    traffic than the arithmetic.
     """
     device = bucket.params[0].device
-    batched = bucket.params[0].dtype == acc_dtype
-    on_cpu = device.type == "cpu"
-    sums: list[Tensor | None] = [None] * len(grads)
-    small = [i for i, n in enumerate(bucket.numels) if batched and (n <= _BATCHED or not on_cpu)]
+    if bucket.small is None:
+        bucket.small = [i for i, n in enumerate(bucket.numels) if n <= _BATCHED]
+        lengths = [bucket.numels[i] for i in bucket.small]
+        bucket.small_lengths = torch.tensor(lengths, dtype=torch.int64, device=device)
+    small = bucket.small
+    sums = torch.empty(len(grads), dtype=acc_dtype, device=device)
     if small:
-        diffs = torch._foreach_sub([grads[i] for i in small], [bucket.exp_avgs[i] for i in small])
-        scales = torch._foreach_add([bucket.exp_avg_sqs[i] for i in small], _scalar(eps, device))
-        torch._foreach_sqrt_(scales)
-        torch._foreach_div_(diffs, scales)
-        norms = torch._foreach_norm(diffs)
-        for i, squared in zip(small, torch._foreach_mul(norms, norms)):
-            sums[i] = squared
-    chunked = [i for i in range(len(grads)) if sums[i] is None]
-    if chunked:
-        # off the CPU a chunk is a whole tensor: there a kernel launch costs more than cache misses
-        size = max(bucket.numels[i] for i in chunked)
-        size = min(size, _CHUNK) if on_cpu else size
-        if bucket.scratch is None or bucket.scratch.dtype != acc_dtype or bucket.scratch.shape[1] < size:
-            bucket.scratch = torch.empty((2, size), dtype=acc_dtype, device=device)
-        chunk = bucket.scratch.shape[1]
-        for i in chunked:
-            g, m, v = (t.reshape(-1) for t in (grads[i], bucket.exp_avgs[i], bucket.exp_avg_sqs[i]))
-            parts = []
-            for begin in range(0, bucket.numels[i], chunk):
-                end = min(begin + chunk, bucket.numels[i])
-                diff, ratio = bucket.scratch[0, : end - begin], bucket.scratch[1, : end - begin]
-                torch.sub(g[begin:end], m[begin:end], out=diff)
-                torch.add(v[begin:end], eps, out=ratio)
-                torch.div(diff, ratio, out=ratio)
-                parts.append(torch.dot(diff, ratio))
-            sums[i] = parts[0] if len(parts) == 1 else torch.stack(parts).sum()
-    return torch.stack(cast(list[Tensor], sums))
+        flat = [torch.cat([tensors[i].reshape(-1) for i in small]).to(acc_dtype) for tensors in (grads, bucket.exp_avgs)]
+        scale = torch.cat([bucket.exp_avg_sqs[i].reshape(-1) for i in small]).to(acc_dtype).add_(eps)
+        diff = flat[0].sub_(flat[1])
+        segment_sums = torch.segment_reduce(diff.mul_(diff).div_(scale), "sum", lengths=bucket.small_lengths)
+        if len(small) == len(grads):
+            return segment_sums
+        sums[small] = segment_sums
+    chunked = [i for i in range(len(grads)) if bucket.numels[i] > _BATCHED]
+    # off the CPU a chunk is a whole tensor: there a kernel launch costs more than cache misses
+    size = max(bucket.numels[i] for i in chunked)
+    size = min(size, _CHUNK) if device.type == "cpu" else size
+    if bucket.scratch is None or bucket.scratch.dtype != acc_dtype or bucket.scratch.shape[1] < size:
+        bucket.scratch = torch.empty((2, size), dtype=acc_dtype, device=device)
+    chunk = bucket.scratch.shape[1]
+    for i in chunked:
+        g, m, v = (t.reshape(-1) for t in (grads[i], bucket.exp_avgs[i], bucket.exp_avg_sqs[i]))
+        parts = []
+        for begin in range(0, bucket.numels[i], chunk):
+            end = min(begin + chunk, bucket.numels[i])
+            diff, ratio = bucket.scratch[0, : end - begin], bucket.scratch[1, : end - begin]
+            torch.sub(g[begin:end], m[begin:end], out=diff)
+            torch.add(v[begin:end], eps, out=ratio)
+            torch.div(diff, ratio, out=ratio)
+            parts.append(torch.dot(diff, ratio))
+        sums[i] = parts[0] if len(parts) == 1 else torch.stack(parts).sum()
+    return sums
 
 
 def _t_momentum_weights(
@@ -222,11 +225,13 @@ def _t_momentum_weights(
     if numels is None or numels.dtype != acc_dtype:
         numels = bucket.numel_tensor = torch.tensor(bucket.numels, dtype=acc_dtype, device=bucket.params[0].device)
     weights = numels * (k_dof + 1.0) / (sq_dists + numels * k_dof)
-    old_totals = torch.stack(bucket.t_weights).to(acc_dtype)
+    old_totals = bucket.t_weight_stack.to(acc_dtype)
     totals = old_totals + weights
     one_minus_beta_w = weights / totals
-    torch._foreach_copy_(bucket.t_weights, (totals * beta1).to(dtype).unbind())
-    return one_minus_beta_w.to(dtype).unbind(), old_totals / totals
+    beta_w = old_totals / totals
+    # every parameter's state["t_weight"] is a view of this stack
+    bucket.t_weight_stack.copy_(totals * beta1)
+    return one_minus_beta_w.to(dtype).unbind(), beta_w
 
 
 def _count_replacements(counters: list[Tensor], exp_avg_sqs: list[Tensor], max_exp_avg_sqs: list[Tensor]) -> None:
@@ -577,6 +582,9 @@ class DAmsGrad(Optimizer):
             if state["step"].device != step_device or state["step"].dtype != step_dtype:
                 state["step"] = state["step"].to(device=step_device, dtype=step_dtype)
         states = [self.state[p] for p in params]
+        t_weight_stack = torch.stack([s["t_weight"] for s in states])
+        for s, view in zip(states, t_weight_stack.unbind()):
+            s["t_weight"] = view
         return _Bucket(
             path=path,
             indices=indices,
@@ -586,6 +594,7 @@ class DAmsGrad(Optimizer):
             max_exp_avg_sqs=[s["max_exp_avg_sq"] for s in states],
             state_steps=[s["step"] for s in states],
             t_weights=[s["t_weight"] for s in states],
+            t_weight_stack=t_weight_stack,
             numels=[p.numel() for p in params],
         )
 
