@@ -47,10 +47,13 @@ import argparse
 import math
 import multiprocessing
 import platform
+import shlex
+import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field, replace
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
@@ -73,12 +76,19 @@ __all__ = [
     "DataConfig",
     "LatentDynamics",
     "add_arguments",
+    "config_from_args",
     "cpg_trajectories",
     "evaluate",
+    "improvement_table",
     "main",
     "make_dataset",
+    "plot",
+    "report",
     "run",
+    "run_all",
+    "summary_table",
     "train",
+    "windows",
 ]
 
 #: legs in the order of the state: left front, middle, hind, then right front, middle, hind
@@ -525,8 +535,6 @@ def report(
     :param runs: see :func:`run_all`
     :param command_line: the command that produced the results, for the record
     """
-    from importlib.metadata import version
-
     data = config.data
     versions = ", ".join(f"{name} {version(name)}" for name in ("torch", "rliable", "sb3-damsgrad"))
     lines = [
@@ -738,9 +746,6 @@ def main(args: argparse.Namespace) -> int:
     :param args: the parsed options (see :func:`add_arguments`)
     :return: the exit status
     """
-    import shlex
-    import sys
-
     config = config_from_args(args)
     variants = expand_variants(args.variants, args.beta3, bases=(PROPOSAL,))
     for beta3 in args.beta3:
