@@ -2,7 +2,8 @@
 
 Times, interleaved in one process on the CPU with one thread, the default DAmsGrad step (``k_dof``
 infinite), the td-AmsGrad step (``k_dof=1``) and, inside the latter, the t-momentum reduction
-``sum((g - m)^2 / (v + eps))`` of every tensor (``_squared_distances``), on the parameter set of
+``sum((g - m)^2 / (v + eps))`` of every tensor (``_squared_distances``), and the time it takes just to
+read ``g``, ``m`` and ``v`` once (the floor of any such reduction), on the parameter set of
 ``step_time.py``'s ``mlp-10M``. Prints the medians over rounds::
 
     python benchmarks/td_breakdown.py --rounds 9 --steps 3
@@ -55,8 +56,17 @@ def main() -> None:
         return result
 
     optimizer_module._squared_distances = timed
-    times: dict[str, list[float]] = {name: [] for name in [*contenders, "td-AmsGrad reduction"]}
+    td = contenders["td-AmsGrad default"]
+    state = [td.state[p] for p in td.param_groups[0]["params"]]
+    operands = [p.grad for p in td.param_groups[0]["params"]] + [s[k] for s in state for k in ("exp_avg", "exp_avg_sq")]
+    times: dict[str, list[float]] = {name: [] for name in [*contenders, "td-AmsGrad reduction", "read g, m, v once"]}
     for _ in range(args.rounds):
+        # the floor of any reduction over g, m and v: reading each once (a sum each)
+        start = time.perf_counter()
+        for _ in range(args.steps):
+            for tensor in operands:
+                tensor.sum()
+        times["read g, m, v once"].append((time.perf_counter() - start) / args.steps * 1e3)
         for name, optimizer in contenders.items():
             reduction[0] = 0.0
             start = time.perf_counter()
