@@ -121,6 +121,7 @@ class _Bucket:
     numel_tensor: Tensor | None = None
     small: list[int] | None = None  # the tensors of the flat reduction, and their lengths on the device
     small_lengths: Tensor | None = None
+    chunked: list[int] = field(default_factory=list)  # the others: reduced through the scratch buffers
 
 
 def _scalar(value: float, device: torch.device) -> float | Tensor:
@@ -172,19 +173,20 @@ def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dty
     device = bucket.params[0].device
     if bucket.small is None:
         bucket.small = [i for i, n in enumerate(bucket.numels) if n <= _BATCHED]
+        bucket.chunked = [i for i, n in enumerate(bucket.numels) if n > _BATCHED]
         lengths = [bucket.numels[i] for i in bucket.small]
         bucket.small_lengths = torch.tensor(lengths, dtype=torch.int64, device=device)
-    small = bucket.small
-    sums = torch.empty(len(grads), dtype=acc_dtype, device=device)
+    small, chunked = bucket.small, bucket.chunked
     if small:
         flat = [torch.cat([tensors[i].reshape(-1) for i in small]).to(acc_dtype) for tensors in (grads, bucket.exp_avgs)]
         scale = torch.cat([bucket.exp_avg_sqs[i].reshape(-1) for i in small]).to(acc_dtype).add_(eps)
         diff = flat[0].sub_(flat[1])
         segment_sums = torch.segment_reduce(diff.mul_(diff).div_(scale), "sum", lengths=bucket.small_lengths)
-        if len(small) == len(grads):
+        if not chunked:
             return segment_sums
+    sums = torch.empty(len(grads), dtype=acc_dtype, device=device)
+    if small:
         sums[small] = segment_sums
-    chunked = [i for i in range(len(grads)) if bucket.numels[i] > _BATCHED]
     # off the CPU a chunk is a whole tensor: there a kernel launch costs more than cache misses
     size = max(bucket.numels[i] for i in chunked)
     size = min(size, _CHUNK) if device.type == "cpu" else size
@@ -207,15 +209,15 @@ def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dty
 
 def _t_momentum_weights(
     bucket: _Bucket, grads: list[Tensor], *, beta1: float, eps: float, k_dof: float
-) -> tuple[tuple[Tensor, ...], Tensor]:
+) -> tuple[Tensor, Tensor]:
     """Student-t weights of t-Adam for each tensor, from ``m`` and ``v`` of the previous step.
 
     ``w = (nu + d) / (nu + sum((g - m)^2 / (v + eps)))`` with ``d = numel`` and ``nu = k_dof * d``;
     ``W <- beta1 * (W + w)`` is updated in place. One reduction per tensor, then the scalar algebra
     of all tensors at once, on the device: no host sync.
 
-    :return: ``1 - beta_w`` per tensor as 0-dim tensors in the parameters' dtype, and ``beta_w`` of
-        all tensors as one vector in the accumulation dtype; ``beta_w = W_old / (W_old + w)``
+    :return: ``1 - beta_w`` and ``beta_w`` of all tensors, each as one vector in the accumulation
+        dtype; ``beta_w = W_old / (W_old + w)``
     """
     dtype = bucket.params[0].dtype
     acc_dtype = torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
@@ -231,7 +233,7 @@ def _t_momentum_weights(
     beta_w = old_totals / totals
     # every parameter's state["t_weight"] is a view of this stack
     bucket.t_weight_stack.copy_(totals * beta1)
-    return one_minus_beta_w.to(dtype).unbind(), beta_w
+    return one_minus_beta_w, beta_w
 
 
 def _count_replacements(counters: list[Tensor], exp_avg_sqs: list[Tensor], max_exp_avg_sqs: list[Tensor]) -> None:
@@ -319,7 +321,7 @@ def _multi_tensor_damsgrad(
         torch._foreach_lerp_(bucket.exp_avgs, grads, 1 - beta1)
     else:
         one_minus_beta_w, _ = _t_momentum_weights(bucket, grads, beta1=beta1, eps=eps, k_dof=k_dof)
-        torch._foreach_lerp_(bucket.exp_avgs, grads, one_minus_beta_w)
+        torch._foreach_lerp_(bucket.exp_avgs, grads, one_minus_beta_w.to(params[0].dtype).unbind())
     torch._foreach_mul_(bucket.exp_avg_sqs, beta2)
     torch._foreach_addcmul_(bucket.exp_avg_sqs, grads, grads, 1 - beta2)
     del grads
