@@ -1,0 +1,50 @@
+"""The benchmark scripts run end to end at tiny sizes and print their reports (no timing is checked)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def run_script(name: str, *args: str, cwd: Path) -> str:
+    """Run one benchmark script in a fresh interpreter and return what it printed.
+
+    :param name: the script's file name in ``benchmarks/``
+    :param args: its command-line arguments
+    :param cwd: the working directory
+    :return: its standard output
+    """
+    completed = subprocess.run(
+        [sys.executable, str(BENCHMARKS / name), *args], cwd=cwd, capture_output=True, text=True, timeout=600
+    )
+    assert completed.returncode == 0, completed.stderr[-4000:]
+    return completed.stdout
+
+
+def test_step_time_reports_table_and_targets(tmp_path: Path) -> None:
+    output = tmp_path / "step_time.md"
+    args = ("--sizes", "sb3-64x64", "--rounds", "2", "--steps", "2", "--warmup", "1", "--output", str(output))
+    printed = run_script("step_time.py", *args, cwd=tmp_path)
+    report = output.read_text()
+    assert "torch AMSGrad fused" in report and "DAmsGrad default" in report
+    # the SB3-size target is checked, the 10M ones are reported as not run
+    assert "DAmsGrad default <= 1.00x torch AMSGrad foreach at sb3-64x64" in printed
+    assert "SKIP" in printed
+
+
+def test_sac_throughput_reports_every_contender(tmp_path: Path) -> None:
+    output = tmp_path / "sac.md"
+    args = ("--rounds", "1", "--steps", "16", "--warmup", "24", "--learning-starts", "8", "--output", str(output))
+    run_script("sac_throughput.py", *args, cwd=tmp_path)
+    report = output.read_text()
+    for contender in ("sb3-adam", "td-amsgrad", "td-amsgrad+callback", "sb3-adam+callback"):
+        assert f"| {contender} |" in report
+
+
+def test_td_breakdown_prints_every_part(tmp_path: Path) -> None:
+    printed = run_script("td_breakdown.py", "--rounds", "1", "--steps", "1", cwd=tmp_path)
+    for part in ("torch AMSGrad fused", "DAmsGrad default", "td-AmsGrad default", "td-AmsGrad reduction", "read g, m, v once"):
+        assert part in printed
