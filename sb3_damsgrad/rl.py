@@ -318,7 +318,14 @@ def interval_estimates(score_dict: dict[str, Any], func: Callable[..., np.ndarra
     """
     from rliable import library as rly
 
-    return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=np.random.RandomState(seed))
+    # rliable 1.2 draws its resampling indices from numpy's global RNG and leaves ``random_state``
+    # unused there: seeding the global one (and restoring it after) is what makes the CIs reproducible
+    global_state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=np.random.RandomState(seed))
+    finally:
+        np.random.set_state(global_state)
 
 
 def score_table(finals: pd.DataFrame, infos: Sequence[dict[str, Any]], reps: int = 2000, seed: int = 0) -> pd.DataFrame:

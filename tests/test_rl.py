@@ -62,3 +62,24 @@ def test_rl_on_a_local_dask_cluster(tmp_path: Path) -> None:
     assert main(["rl", *args]) == 0
     runs = pd.read_csv(out / "runs.csv")
     assert sorted(runs["seed"]) == [0, 1] and (runs["optimizer_updates"] > 0).all()
+
+
+def test_bootstrap_cis_are_reproducible_and_leave_numpy_alone() -> None:
+    import numpy as np
+
+    from sb3_damsgrad.rl import improvements, interval_estimates
+
+    rng = np.random.default_rng(0)
+    scores = {name: rng.normal(loc, 10.0, size=(5, 1)) for name, loc in (("a", 100.0), ("b", 110.0), ("c", 90.0))}
+    np.random.seed(123)
+    before = np.random.get_state()[1].copy()
+    mean = lambda x: np.array([np.mean(x)])  # noqa: E731
+    first = interval_estimates(scores, mean, 200, seed=0)[1]
+    second = interval_estimates(scores, mean, 200, seed=0)[1]
+    other = interval_estimates(scores, mean, 200, seed=1)[1]
+    for name in scores:
+        np.testing.assert_array_equal(first[name], second[name])
+    assert any(not np.array_equal(first[name], other[name]) for name in scores)
+    assert improvements(scores, "a", 200, seed=0) == improvements(scores, "a", 200, seed=0)
+    # the caller's global RNG state is as it was
+    np.testing.assert_array_equal(np.random.get_state()[1], before)
