@@ -105,7 +105,10 @@ def main() -> None:
     passes: dict[str, Callable[[], object]] = {"read g, m, v once": lambda: [t.sum() for t in grads + exp_avgs + exp_avg_sqs]}
     if args.compiled:
         one_pass = compiled_reduction(td.param_groups[0]["eps"])
-        one_pass(grads, exp_avgs, exp_avg_sqs)  # compiles, once per tensor shape
+        try:
+            one_pass(grads, exp_avgs, exp_avg_sqs)  # compiles, once per tensor shape
+        except Exception as error:  # inductor's failures (no C++ compiler, ...) have no common type
+            parser.error(f"--compiled: torch.compile failed on this machine: {type(error).__name__}: {error}")
         passes["one-pass reduction"] = lambda: one_pass(grads, exp_avgs, exp_avg_sqs)
     times: dict[str, list[float]] = {name: [] for name in [*contenders, "td-AmsGrad reduction", *passes]}
     for _ in range(args.rounds):
