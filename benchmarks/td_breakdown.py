@@ -22,37 +22,23 @@ from collections.abc import Callable
 from typing import Any
 
 import torch
-from step_time import LARGE_SIZE, param_sets  # this folder's step-time benchmark, for the same tensors
+
+# this folder's step-time benchmark, for the same tensors and contenders
+from step_time import DEFAULT, FUSED_BASELINE, LARGE_SIZE, TD_DEFAULT, contenders, copy_params, make_tensors, param_sets
 
 import sb3_damsgrad.optimizer as optimizer_module
-from sb3_damsgrad import DAmsGrad
 
 SHAPES = param_sets()[LARGE_SIZE]
-BASELINE = "torch AMSGrad fused"
 FLOOR = "default + one-pass reduction"
 
 
-def parameters() -> list[torch.Tensor]:
-    """Fresh parameters of the benchmarked set, with fixed random gradients."""
-    params = [torch.randn(shape, requires_grad=True) for shape in SHAPES]
-    for p in params:
-        p.grad = torch.randn_like(p) * 1e-2
-    return params
+def build(name: str) -> torch.optim.Optimizer:
+    """One of ``step_time.py``'s contenders over fresh parameters of the benchmarked set, stepped once.
 
-
-def build(**kwargs: Any) -> DAmsGrad:
-    """A DAmsGrad over fresh parameters, stepped once.
-
-    :param kwargs: DAmsGrad's keyword arguments
+    :param name: the contender's name in ``step_time.contenders()``
     """
-    optimizer = DAmsGrad(parameters(), lr=1e-3, **kwargs)
-    optimizer.step()
-    return optimizer
-
-
-def build_torch() -> torch.optim.Adam:
-    """Torch's fused AMSGrad over fresh parameters, stepped once."""
-    optimizer = torch.optim.Adam(parameters(), lr=1e-3, amsgrad=True, fused=True)
+    values, grads = make_tensors(SHAPES, torch.device("cpu"), seed=0)
+    optimizer = contenders()[name](copy_params(values, grads))
     optimizer.step()
     return optimizer
 
@@ -82,11 +68,7 @@ def main() -> None:
     parser.add_argument("--compiled", action="store_true", help="also time a one-pass reduction from torch.compile")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    contenders: dict[str, torch.optim.Optimizer] = {
-        BASELINE: build_torch(),
-        "DAmsGrad default": build(),
-        "td-AmsGrad default": build(k_dof=1.0),
-    }
+    optimizers = {name: build(name) for name in (FUSED_BASELINE, DEFAULT, TD_DEFAULT)}
 
     reduction = [0.0]
     original = optimizer_module._squared_distances
@@ -98,7 +80,7 @@ def main() -> None:
         return result
 
     optimizer_module._squared_distances = timed
-    td = contenders["td-AmsGrad default"]
+    td = optimizers[TD_DEFAULT]
     params = td.param_groups[0]["params"]
     grads = [p.grad for p in params]
     exp_avgs, exp_avg_sqs = ([td.state[p][key] for p in params] for key in ("exp_avg", "exp_avg_sq"))
@@ -110,27 +92,27 @@ def main() -> None:
         except Exception as error:  # inductor's failures (no C++ compiler, ...) have no common type
             parser.error(f"--compiled: torch.compile failed on this machine: {type(error).__name__}: {error}")
         passes["one-pass reduction"] = lambda: one_pass(grads, exp_avgs, exp_avg_sqs)
-    times: dict[str, list[float]] = {name: [] for name in [*contenders, "td-AmsGrad reduction", *passes]}
+    times: dict[str, list[float]] = {name: [] for name in [*optimizers, "td-AmsGrad reduction", *passes]}
     for _ in range(args.rounds):
         for name, run in passes.items():
             start = time.perf_counter()
             for _ in range(args.steps):
                 run()
             times[name].append((time.perf_counter() - start) / args.steps * 1e3)
-        for name, optimizer in contenders.items():
+        for name, optimizer in optimizers.items():
             reduction[0] = 0.0
             start = time.perf_counter()
             for _ in range(args.steps):
                 optimizer.step()
             times[name].append((time.perf_counter() - start) / args.steps * 1e3)
-            if name.startswith("td"):
+            if name == TD_DEFAULT:
                 times["td-AmsGrad reduction"].append(reduction[0] / args.steps * 1e3)
     medians = {name: statistics.median(values) for name, values in times.items()}
     if args.compiled:
-        medians[FLOOR] = medians["DAmsGrad default"] + medians["one-pass reduction"]
+        medians[FLOOR] = medians[DEFAULT] + medians["one-pass reduction"]
     print(f"mlp-10M ({sum(torch.Size(s).numel() for s in SHAPES):,} parameters), {args.rounds} rounds x {args.steps} steps")
     for name, value in medians.items():
-        print(f"{name:28s} median {value:8.2f} ms/step   {value / medians[BASELINE]:5.2f}x {BASELINE}")
+        print(f"{name:28s} median {value:8.2f} ms/step   {value / medians[FUSED_BASELINE]:5.2f}x {FUSED_BASELINE}")
 
 
 if __name__ == "__main__":
