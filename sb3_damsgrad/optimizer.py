@@ -39,6 +39,8 @@ __all__ = ["IMPLEMENTATIONS", "DAmsGrad", "ReplacementCount", "validate_hyperpar
 
 #: the hyperparameters each param group carries, beside ``params``
 _GROUP_KEYS = ("lr", "betas", "beta3", "eps", "weight_decay", "k_dof")
+#: the param-group keys of torch.optim.Adam that DAmsGrad has no use for (checked, then dropped, on load)
+_ADAM_ONLY_KEYS = ("amsgrad", "maximize", "capturable", "differentiable", "decoupled_weight_decay")
 
 
 def _is_number(value: Any) -> bool:
@@ -55,11 +57,11 @@ def validate_hyperparameters(group: dict[str, Any]) -> None:
         if lr.numel() != 1:
             raise ValueError("lr as a Tensor must have one element")
         lr = float(lr)
-    if not _is_number(lr) or not lr >= 0.0:
-        raise ValueError(f"Invalid learning rate lr={group['lr']!r}: it must be >= 0")
+    if not _is_number(lr) or not 0.0 <= lr < math.inf:
+        raise ValueError(f"Invalid learning rate lr={group['lr']!r}: it must be finite and >= 0")
     eps = group["eps"]
-    if not _is_number(eps) or not eps >= 0.0:
-        raise ValueError(f"Invalid epsilon eps={eps!r}: it must be >= 0")
+    if not _is_number(eps) or not 0.0 <= eps < math.inf:
+        raise ValueError(f"Invalid epsilon eps={eps!r}: it must be finite and >= 0")
     betas = group["betas"]
     if not isinstance(betas, (tuple, list)) or len(betas) != 2:
         raise ValueError(f"Invalid betas={betas!r}: it must be a pair (beta1, beta2)")
@@ -73,8 +75,8 @@ def validate_hyperparameters(group: dict[str, Any]) -> None:
     if not _is_number(k_dof) or not k_dof > 0.0:
         raise ValueError(f"Invalid k_dof={k_dof!r}: it must be > 0 (math.inf for the usual momentum)")
     weight_decay = group["weight_decay"]
-    if not _is_number(weight_decay) or not weight_decay >= 0.0:
-        raise ValueError(f"Invalid weight_decay={weight_decay!r}: it must be >= 0")
+    if not _is_number(weight_decay) or not 0.0 <= weight_decay < math.inf:
+        raise ValueError(f"Invalid weight_decay={weight_decay!r}: it must be finite and >= 0")
 
 
 @dataclass
@@ -108,6 +110,7 @@ class _Bucket:
     path: str
     indices: list[int]  # positions in the group's list of parameters with a gradient
     params: list[Tensor]
+    states: list[dict[str, Any]]  # each parameter's entry of optimizer.state, holding the tensors below
     exp_avgs: list[Tensor]
     exp_avg_sqs: list[Tensor]
     max_exp_avg_sqs: list[Tensor]
@@ -115,6 +118,7 @@ class _Bucket:
     t_weights: list[Tensor]  # views of t_weight_stack: each parameter's state["t_weight"]
     t_weight_stack: Tensor
     numels: list[int]
+    host_steps: list[float]  # fused path: the values of state_steps, on the host (reading a GPU's would sync)
     counters: list[Tensor] = field(default_factory=list)
     counted_steps: int = 0
     scratch: Tensor | None = None
@@ -122,6 +126,18 @@ class _Bucket:
     small: list[int] | None = None  # the tensors of the flat reduction, and their lengths on the device
     small_lengths: Tensor | None = None
     chunked: list[int] = field(default_factory=list)  # the others: reduced through the scratch buffers
+
+
+def _is_dense(tensor: Tensor) -> bool:
+    """Whether the tensor's elements fill its memory without gaps or overlaps, in any order of dimensions."""
+    expected = 1
+    for stride, size in sorted((st, n) for st, n in zip(tensor.stride(), tensor.shape) if n != 1):
+        if size == 0:
+            return True
+        if stride != expected:
+            return False
+        expected *= size
+    return True
 
 
 def _scalar(value: float, device: torch.device) -> float | Tensor:
@@ -157,6 +173,8 @@ def _denormals_as_zero(device: torch.device) -> Iterator[None]:
 #: on the CPU, tensors with more elements than this are reduced in chunks of this size, whose
 #: temporaries stay in the core's L2 cache; the fused path also steps each of them on its own
 _CHUNK = 1 << 16
+#: the fused path's t-momentum runs torch's kernel with this beta1 (see _fused_damsgrad)
+_KERNEL_BETA1 = 1.0 - 2.0**-16
 #: tensors up to this size are reduced together, concatenated into one flat buffer: there the cost
 #: of an op call outweighs that of copying them
 _BATCHED = 1 << 12
@@ -207,6 +225,11 @@ def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dty
     return sums
 
 
+def _accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The dtype the t-momentum's reduction and weights are computed in: float32 for half precision."""
+    return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
+
+
 def _t_momentum_weights(
     bucket: _Bucket, grads: list[Tensor], *, beta1: float, eps: float, k_dof: float
 ) -> tuple[Tensor, Tensor]:
@@ -219,8 +242,7 @@ def _t_momentum_weights(
     :return: ``1 - beta_w`` and ``beta_w`` of all tensors, each as one vector in the accumulation
         dtype; ``beta_w = W_old / (W_old + w)``
     """
-    dtype = bucket.params[0].dtype
-    acc_dtype = torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
+    acc_dtype = _accumulation_dtype(bucket.params[0].dtype)
     with _denormals_as_zero(bucket.params[0].device):
         sq_dists = _squared_distances(bucket, grads, eps, acc_dtype)
     numels = bucket.numel_tensor
@@ -272,10 +294,13 @@ def _single_tensor_damsgrad(
             exp_avg.lerp_(grad, 1 - beta1)
         else:
             t_weight = bucket.t_weights[i]
+            # in float32 for half-precision tensors, as on the other paths: k_dof * d alone can exceed float16
+            acc_dtype = _accumulation_dtype(param.dtype)
             d = grad.numel()
-            sq_dist = (grad - exp_avg).square_().div_(exp_avg_sq + eps).sum()
-            w = ((k_dof + 1.0) * d / (k_dof * d + sq_dist)).to(t_weight.dtype)
-            new_total = t_weight + w
+            diff = grad.to(acc_dtype) - exp_avg
+            sq_dist = diff.square_().div_(exp_avg_sq.to(acc_dtype) + eps).sum()
+            w = (k_dof + 1.0) * d / (k_dof * d + sq_dist)
+            new_total = t_weight.to(acc_dtype) + w
             exp_avg.lerp_(grad, (w / new_total).to(exp_avg.dtype))
             t_weight.copy_(new_total * beta1)
         exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
@@ -355,10 +380,13 @@ def _fused_damsgrad(
 ) -> None:
     params = bucket.params
     device = params[0].device
+    # the kernel pairs elements in memory order, so a gradient laid out otherwise than its parameter is copied
+    grads = [_like(p, g) for p, g in zip(params, grads)]
     # torch's fused AMSGrad kernel computes max(v_max, v): scaling v_max by beta3 first makes it d-AmsGrad.
     if beta3 != 1.0:
         torch._foreach_mul_(bucket.max_exp_avg_sqs, _scalar(beta3, device))
     _increment_steps(bucket.state_steps)
+    bucket.host_steps = [step + 1.0 for step in bucket.host_steps]
     kernel = dict(amsgrad=True, beta2=beta2, weight_decay=weight_decay, eps=eps, maximize=False)
     everything = range(len(params))
     if math.isinf(k_dof) or beta1 == 0.0:
@@ -375,24 +403,36 @@ def _fused_damsgrad(
             for i, n in enumerate(bucket.numels):
                 # beta_w = 1 (w = 0: an infinite distance) would make that correction 0 / 0
                 if n > _CHUNK and factors[i] < 1.0:
-                    step = _get_value(bucket.state_steps[i])
+                    step = bucket.host_steps[i]
                     correction = (1.0 - factors[i] ** step) / (1.0 - beta1**step)
                     _fused_adam(bucket, grads, [i], lr=lr * correction, beta1=factors[i], **kernel)
                     alone.append(i)
         rest = [i for i in everything if i not in alone] if alone else everything
         if rest:
-            # The kernel applies m <- beta1 * m + (1 - beta1) * g. Moving m to
-            # m' = (beta_w / beta1) * m + (1 - beta_w / beta1) * g beforehand makes that
-            # beta_w * m + (1 - beta_w) * g.
+            # The kernel applies m <- b * m + (1 - b) * g with b = _KERNEL_BETA1. Moving m beforehand
+            # to m' = m + c * (g - m), c = 1 - beta_w / b, makes that beta_w * m + (1 - beta_w) * g.
+            # With b close to 1, c lies in (-2^-16, 1]: m' interpolates, so no precision is lost
+            # to cancellation (with b = beta1, an outlier's c of 1 - 1 / beta1 would extrapolate).
             rest_beta_w = beta_w[rest] if alone else beta_w
-            pre_weights = (1.0 - rest_beta_w / beta1).to(params[0].dtype).unbind()
+            pre_weights = (1.0 - rest_beta_w / _KERNEL_BETA1).to(params[0].dtype).unbind()
             exp_avgs = [bucket.exp_avgs[i] for i in rest] if alone else bucket.exp_avgs
             rest_grads = [decayed_grads[i] for i in rest] if alone else decayed_grads
             torch._foreach_lerp_(exp_avgs, rest_grads, pre_weights)
-            _fused_adam(bucket, grads, rest, lr=lr, beta1=beta1, **kernel)
+            # the kernel divides lr by 1 - b**t: each step count gets the lr that makes that 1 - beta1**t
+            by_step: dict[float, list[int]] = {}
+            for i in rest:
+                by_step.setdefault(bucket.host_steps[i], []).append(i)
+            for step, indices in by_step.items():
+                correction = (1.0 - _KERNEL_BETA1**step) / (1.0 - beta1**step)
+                _fused_adam(bucket, grads, indices, lr=lr * correction, beta1=_KERNEL_BETA1, **kernel)
         del decayed_grads
     if track:
         _count_replacements(bucket.counters, bucket.exp_avg_sqs, bucket.max_exp_avg_sqs)
+
+
+def _like(param: Tensor, tensor: Tensor) -> Tensor:
+    """``tensor``, or a copy of it laid out in memory as ``param`` is (strides included)."""
+    return tensor if tensor.stride() == param.stride() else torch.empty_like(param).copy_(tensor)
 
 
 def _fused_adam(bucket: _Bucket, grads: list[Tensor], indices: range | list[int], **hyperparameters: Any) -> None:
@@ -495,14 +535,19 @@ class DAmsGrad(Optimizer):
         """
         merged = {**self.defaults, **{k: v for k, v in param_group.items() if k != "params"}}
         validate_hyperparameters(merged)
+        if merged["foreach"] and merged["fused"]:
+            raise ValueError("foreach=True and fused=True cannot be set together")
+        params = param_group["params"]
+        # a generator could be read only once: torch's Optimizer takes a list too
+        param_group["params"] = params = [params] if isinstance(params, Tensor) else list(params)
+        if merged["fused"]:
+            for p in params:
+                self._check_fused(p)
         if "betas" in param_group:
             param_group["betas"] = tuple(param_group["betas"])
         if _is_number(param_group.get("k_dof")):
             param_group["k_dof"] = float(param_group["k_dof"])
         super().add_param_group(param_group)
-        if self.param_groups[-1]["fused"]:
-            for p in self.param_groups[-1]["params"]:
-                self._check_fused(p)
         if getattr(self, "_cache", None) is not None:
             self._drop_cache()
 
@@ -513,15 +558,28 @@ class DAmsGrad(Optimizer):
             raise RuntimeError(
                 f"fused=True needs real floating point parameters on one of {devices}; got {p.dtype} on {p.device.type}"
             )
+        if not _is_dense(p):
+            raise RuntimeError(
+                f"fused=True needs parameters without gaps in memory; got shape {tuple(p.shape)} with strides "
+                f"{p.stride()} (use foreach=True, or a contiguous copy of the parameter)"
+            )
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = super().__getstate__()
+        # a copy keeps counting as the original does (the counts themselves stay with the original)
+        state.update(track_replacements=self.track_replacements, track_every=self.track_every)
+        state["_steps_taken"] = self._steps_taken
+        return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        # torch's load_state_dict comes through here too, on a live optimizer whose counts must survive
         super().__setstate__(state)
         self.__dict__.setdefault("track_replacements", False)
         self.__dict__.setdefault("track_every", 1)
         self.__dict__.setdefault("_steps_taken", 0)
+        self.__dict__.setdefault("_counters", {})
+        self.__dict__.setdefault("_counted", {})
         self._cache = {}
-        self._counters = {}
-        self._counted = {}
         for group in self.param_groups:
             group.setdefault("foreach", None)
             group.setdefault("fused", None)
@@ -535,7 +593,7 @@ class DAmsGrad(Optimizer):
         if group["foreach"] is not None:
             return "foreach" if group["foreach"] else "single_tensor"
         fused, foreach = _default_to_fused_or_foreach(params, differentiable=False, use_fused=group["fused"] is None)
-        if fused:
+        if fused and all(_is_dense(p) for p in params):
             return "fused"
         native = all(type(p) in (Tensor, torch.nn.Parameter) for p in params)
         return "foreach" if foreach or native else "single_tensor"
@@ -551,10 +609,10 @@ class DAmsGrad(Optimizer):
     # ------------------------------------------------------------------ state
     def _buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[_Bucket]:
         """The group's parameters with a gradient, by device and dtype, with their state (cached)."""
-        key = tuple(id(p) for p in params)
+        key = (group["foreach"], group["fused"], *(id(p) for p in params))
         cached = self._cache.get(index)
         if cached is not None:
-            if cached[0] == key:
+            if cached[0] == key and all(self._holds_state_of(bucket) for bucket in cached[1]):
                 return cached[1]
             self._flush_counted(cached[1])
         by_kind: dict[tuple[torch.device, torch.dtype], list[int]] = {}
@@ -563,6 +621,29 @@ class DAmsGrad(Optimizer):
         buckets = [self._new_bucket(group, [params[i] for i in indices], indices) for indices in by_kind.values()]
         self._cache[index] = (key, buckets)
         return buckets
+
+    def _holds_state_of(self, bucket: _Bucket) -> bool:
+        """Whether the bucket still holds the optimizer's state tensors (a user may clear or replace them)."""
+        for p, state, m, v, v_max, step, t_weight in zip(
+            bucket.params,
+            bucket.states,
+            bucket.exp_avgs,
+            bucket.exp_avg_sqs,
+            bucket.max_exp_avg_sqs,
+            bucket.state_steps,
+            bucket.t_weights,
+        ):
+            if id(self.state.get(p)) != id(state):  # (not `is`: mypy would narrow state to Optional)
+                return False
+            if (
+                state.get("exp_avg") is not m
+                or state.get("exp_avg_sq") is not v
+                or state.get("max_exp_avg_sq") is not v_max
+                or state.get("step") is not step
+                or state.get("t_weight") is not t_weight
+            ):
+                return False
+        return True
 
     def _new_bucket(self, group: dict[str, Any], params: list[Tensor], indices: list[int]) -> _Bucket:
         path = self._path(group, params)
@@ -583,6 +664,9 @@ class DAmsGrad(Optimizer):
                 state["t_weight"] = torch.tensor(beta1 / (1 - beta1), dtype=p.dtype, device=p.device)
             if state["step"].device != step_device or state["step"].dtype != step_dtype:
                 state["step"] = state["step"].to(device=step_device, dtype=step_dtype)
+            if fused:
+                for key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq"):
+                    state[key] = _like(p, state[key])
         states = [self.state[p] for p in params]
         t_weight_stack = torch.stack([s["t_weight"] for s in states])
         for s, view in zip(states, t_weight_stack.unbind()):
@@ -591,6 +675,7 @@ class DAmsGrad(Optimizer):
             path=path,
             indices=indices,
             params=params,
+            states=states,
             exp_avgs=[s["exp_avg"] for s in states],
             exp_avg_sqs=[s["exp_avg_sq"] for s in states],
             max_exp_avg_sqs=[s["max_exp_avg_sq"] for s in states],
@@ -598,6 +683,7 @@ class DAmsGrad(Optimizer):
             t_weights=[s["t_weight"] for s in states],
             t_weight_stack=t_weight_stack,
             numels=[p.numel() for p in params],
+            host_steps=torch.stack([s["step"] for s in states]).tolist() if fused else [],
         )
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -611,22 +697,21 @@ class DAmsGrad(Optimizer):
         """
         own = [{key: group[key] for key in ("beta3", "k_dof", "foreach", "fused")} for group in self.param_groups]
         saved_groups = state_dict["param_groups"]
+        for index, (saved, kept) in enumerate(zip(saved_groups, own)):
+            self._check_loadable(index, saved, kept, state_dict["state"])
+        self._drop_cache()
         super().load_state_dict(state_dict)
         for group, saved, kept in zip(self.param_groups, saved_groups, own):
             for key, value in kept.items():
                 if key not in saved or key in ("foreach", "fused"):
                     group[key] = value
-            for adam_only in ("amsgrad", "maximize", "capturable", "differentiable", "decoupled_weight_decay"):
+            for adam_only in _ADAM_ONLY_KEYS:
                 group.pop(adam_only, None)
-            validate_hyperparameters(group)
             beta1 = group["betas"][0]
             for p in group["params"]:
                 state = self.state.get(p)
                 if not state:
                     continue
-                missing = {"exp_avg", "exp_avg_sq", "step"} - state.keys()
-                if missing:
-                    raise RuntimeError(f"state_dict lacks {sorted(missing)} for a parameter of shape {tuple(p.shape)}")
                 if not isinstance(state["step"], Tensor):
                     state["step"] = torch.tensor(float(state["step"]), dtype=_get_scalar_dtype())
                 if "max_exp_avg_sq" not in state:
@@ -634,6 +719,26 @@ class DAmsGrad(Optimizer):
                 if "t_weight" not in state:
                     state["t_weight"] = torch.tensor(beta1 / (1 - beta1), dtype=p.dtype, device=p.device)
         self._drop_cache()
+
+    @staticmethod
+    def _check_loadable(index: int, saved: dict[str, Any], kept: dict[str, Any], states: dict[Any, Any]) -> None:
+        """Raise before anything is loaded if a saved param group or its state cannot resume here."""
+        missing = [key for key in _GROUP_KEYS if key not in saved and key not in kept]
+        if missing:
+            raise ValueError(f"state_dict param group {index} lacks {missing}: it is not from DAmsGrad or torch.optim.Adam")
+        if saved.get("maximize"):
+            raise ValueError(f"state_dict param group {index} has maximize=True: DAmsGrad only minimizes")
+        if saved.get("decoupled_weight_decay") and saved["weight_decay"] != 0:
+            raise ValueError(
+                f"state_dict param group {index} has decoupled_weight_decay=True (AdamW): DAmsGrad's "
+                "weight_decay is Adam's L2 penalty, so resuming would change the training"
+            )
+        validate_hyperparameters({**kept, **{key: saved[key] for key in _GROUP_KEYS if key in saved}})
+        for key in saved["params"]:
+            state = states.get(key)
+            lacking = {"exp_avg", "exp_avg_sq", "step"} - state.keys() if state else set()
+            if lacking:
+                raise RuntimeError(f"state_dict lacks {sorted(lacking)} for parameter {key} of param group {index}")
 
     # ------------------------------------------------------------------ the step
     @torch.no_grad()
@@ -690,6 +795,8 @@ class DAmsGrad(Optimizer):
     def _flush_counted(self, buckets: list[_Bucket]) -> None:
         """Move the count of tracked steps of cached buckets into the per-parameter element totals."""
         for bucket in buckets:
+            if bucket.counted_steps == 0:  # its parameters may have no counters at all
+                continue
             for p, n in zip(bucket.params, bucket.numels):
                 self._counted[p] += bucket.counted_steps * n
             bucket.counted_steps = 0

@@ -13,6 +13,7 @@ from conftest import PATHS, TORCH_PATHS
 from reference import ReferenceDAmsGrad
 
 from sb3_damsgrad import PRESETS, AmsGrad, DAmsGrad, PlainAdam, TAdam, TAmsGrad, TdAmsGrad, preset
+from sb3_damsgrad.optimizer import IMPLEMENTATIONS
 
 SHAPES = [(5, 3), (7,), (2, 3, 4), (1,)]
 
@@ -252,6 +253,9 @@ def test_parameters_without_grad_stay_and_closure_returns_loss(path: str) -> Non
         (dict(k_dof=math.nan), "k_dof"),
         (dict(weight_decay=-0.1), "weight_decay"),
         (dict(lr=math.nan), "lr"),
+        (dict(lr=math.inf), "lr"),
+        (dict(eps=math.inf), "eps"),
+        (dict(weight_decay=math.inf), "weight_decay"),
     ],
 )
 def test_bad_hyperparameters_raise_value_error_naming_them(kwargs: dict, name: str) -> None:
@@ -355,3 +359,174 @@ def test_t_momentum_leaves_the_callers_denormal_setting_alone(flush: bool) -> No
         assert (float(tiny * 1.0) == 0.0) == flush
     finally:
         torch.set_flush_denormal(False)
+
+
+def test_gradients_may_come_and_go_and_groups_be_added_without_tracking(path: str) -> None:
+    a, b = torch.zeros(3, requires_grad=True), torch.zeros(2, requires_grad=True)
+    optimizer = DAmsGrad([a, b], lr=0.1, k_dof=1.0, **PATHS[path])
+    twin_a = a.detach().clone()
+    twin = DAmsGrad([twin_a], lr=0.1, k_dof=1.0, **PATHS[path])
+    for step in range(4):
+        a.grad, b.grad, twin_a.grad = torch.ones(3), None if step % 2 else torch.ones(2), torch.ones(3)
+        optimizer.step()
+        twin.step()
+    optimizer.add_param_group(dict(params=[torch.zeros(1, requires_grad=True)]))
+    a.grad, twin_a.grad = torch.ones(3), torch.ones(3)
+    optimizer.step()
+    twin.step()
+    assert torch.equal(a, twin_a)
+    assert optimizer.state[b]["step"].item() == 2
+
+
+def test_half_precision_t_momentum_agrees_on_every_path(path: str) -> None:
+    """k_dof * numel overflows float16 (40000 > 65504 / 2): the t-weight is computed in float32.
+
+    (eps = 1e-4: the default 1e-8 is 0 in float16, as it is for torch's Adam.)
+    """
+    p = torch.zeros(40000, dtype=torch.float16)
+    reference = torch.zeros(40000, dtype=torch.float32)
+    optimizer = DAmsGrad([p], lr=1e-2, eps=1e-4, k_dof=1.0, **PATHS[path])
+    full = DAmsGrad([reference], lr=1e-2, eps=1e-4, k_dof=1.0, foreach=False)
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        grad = torch.randn(40000, generator=generator)
+        p.grad, reference.grad = grad.half(), grad.half().float()
+        optimizer.step()
+        full.step()
+    torch.testing.assert_close(optimizer.state[p]["exp_avg"].float(), full.state[reference]["exp_avg"], rtol=0, atol=2e-3)
+    torch.testing.assert_close(p.float(), reference, rtol=0, atol=2e-4)  # |p| ~ 1e-2 after 5 steps
+    torch.testing.assert_close(optimizer.state[p]["t_weight"].float(), full.state[reference]["t_weight"], rtol=1e-2, atol=0)
+
+
+def test_cleared_or_replaced_state_and_a_changed_path_take_effect(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    p = torch.zeros(3)
+    optimizer = DAmsGrad([p], lr=0.1, **PATHS[path])
+    for _ in range(3):
+        p.grad = torch.ones(3)
+        optimizer.step()
+    optimizer.state.clear()  # as a user resets the moments
+    p.grad = torch.ones(3)
+    optimizer.step()
+    assert optimizer.state[p]["step"].item() == 1
+    torch.testing.assert_close(optimizer.state[p]["exp_avg"], torch.full((3,), 0.1))
+    optimizer.state[p]["exp_avg"] = torch.zeros(3)
+    optimizer.step()
+    torch.testing.assert_close(optimizer.state[p]["exp_avg"], torch.full((3,), 0.1))
+
+    called = []
+
+    def recording(name: str):
+        function = IMPLEMENTATIONS[name]
+        return lambda *args, **kwargs: (called.append(name), function(*args, **kwargs))
+
+    for name in list(IMPLEMENTATIONS):
+        monkeypatch.setitem(IMPLEMENTATIONS, name, recording(name))
+    other = "single_tensor" if path != "single_tensor" else "foreach"
+    optimizer.param_groups[0].update(PATHS[other])
+    optimizer.step()
+    assert called == [other] and optimizer.implementation() == other
+
+
+def test_a_refused_param_group_is_not_added() -> None:
+    optimizer = DAmsGrad([torch.zeros(2, requires_grad=True)], fused=True)
+    with pytest.raises(RuntimeError, match="fused"):
+        optimizer.add_param_group(dict(params=[torch.zeros(2, dtype=torch.int64)]))
+    with pytest.raises(ValueError, match="foreach"):
+        optimizer.add_param_group(dict(params=[torch.zeros(2, requires_grad=True)], foreach=True))
+    with pytest.raises(ValueError, match="beta3"):
+        optimizer.add_param_group(dict(params=[torch.zeros(2, requires_grad=True)], beta3=2.0))
+    assert len(optimizer.param_groups) == 1
+    optimizer.add_param_group(dict(params=(torch.zeros(2, requires_grad=True) for _ in range(2)), fused=False))
+    assert len(optimizer.param_groups[1]["params"]) == 2
+
+
+def _with(state_dict: dict, **group: object) -> dict:
+    return {**state_dict, "param_groups": [{**state_dict["param_groups"][0], **group}]}
+
+
+def _trained(optimizer_class: type[torch.optim.Optimizer], **kwargs) -> tuple[torch.Tensor, torch.optim.Optimizer]:
+    p = torch.zeros(3, requires_grad=True)
+    optimizer = optimizer_class([p], lr=0.1, **kwargs)
+    for _ in range(2):
+        p.grad = torch.arange(3.0)
+        optimizer.step()
+    return p, optimizer
+
+
+@pytest.mark.parametrize(
+    ("make", "match"),
+    [
+        (lambda: _trained(torch.optim.SGD, momentum=0.9)[1].state_dict(), "lacks"),
+        (lambda: _trained(torch.optim.Adam, maximize=True)[1].state_dict(), "maximize"),
+        (lambda: _trained(torch.optim.AdamW, weight_decay=0.5)[1].state_dict(), "decoupled"),
+        (lambda: _with(_trained(DAmsGrad)[1].state_dict(), beta3=2.0), "beta3"),
+        (lambda: {**_trained(DAmsGrad)[1].state_dict(), "state": {0: {"step": torch.tensor(2.0)}}}, "lacks"),
+    ],
+)
+def test_a_refused_state_dict_changes_nothing(make, match: str) -> None:
+    p, optimizer = _trained(DAmsGrad, beta3=0.99, track_replacements=True)
+    before = copy.deepcopy(optimizer.state_dict())
+    with pytest.raises((ValueError, RuntimeError), match=match):
+        optimizer.load_state_dict(make())
+    after = optimizer.state_dict()
+    assert after["param_groups"] == before["param_groups"]
+    assert all(torch.equal(after["state"][0][k], before["state"][0][k]) for k in before["state"][0])
+    p.grad = torch.ones(3)
+    optimizer.step()  # and it still steps
+    # an AdamW without weight decay is Adam, and loads
+    adam_w = _trained(torch.optim.AdamW, weight_decay=0.0)[1]
+    DAmsGrad([torch.zeros(3, requires_grad=True)]).load_state_dict(adam_w.state_dict())
+
+
+def test_counts_survive_loading_and_copies_keep_counting(path: str) -> None:
+    p = torch.zeros(4, requires_grad=True)
+    optimizer = DAmsGrad([p], beta3=0.5, **PATHS[path], track_replacements=True, track_every=2)
+    for _ in range(3):  # steps 0 and 2 are counted
+        p.grad = torch.ones(4)
+        optimizer.step()
+    optimizer.load_state_dict(optimizer.state_dict())
+    p.grad = torch.ones(4)
+    optimizer.step()  # step 3: not counted
+    optimizer.step()  # step 4: counted
+    assert [(c.replaced, c.total) for c in optimizer.replacement_counts()] == [(12, 12)]
+    twin = copy.deepcopy(optimizer)
+    assert (twin.track_replacements, twin.track_every, twin._steps_taken) == (True, 2, 5)
+
+
+def test_memory_layouts_the_fused_kernel_cannot_walk() -> None:
+    """torch's fused kernel pairs elements in memory order: a parameter with gaps is refused (and the
+    default steps it with foreach), a gradient laid out otherwise than its parameter is copied first."""
+    gappy = torch.zeros(6, 8, dtype=torch.float64)[:, ::2]
+    with pytest.raises(RuntimeError, match="gaps"):
+        DAmsGrad([gappy], fused=True)
+    assert DAmsGrad([gappy]).implementation() == "foreach"
+    params = {name: torch.randn(6, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(1)).t() for name in PATHS}
+    optimizers = {name: DAmsGrad([p], lr=0.1, beta3=0.99, k_dof=1.0, **PATHS[name]) for name, p in params.items()}
+    generator = torch.Generator().manual_seed(2)
+    for _ in range(4):
+        grad = torch.randn(4, 6, dtype=torch.float64, generator=generator)  # contiguous, the parameter is not
+        for name, p in params.items():
+            p.grad = grad.clone()
+            optimizers[name].step()
+    for name in ("foreach", "fused"):
+        torch.testing.assert_close(params[name], params["single_tensor"], rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize(("dtype", "tolerance"), [(torch.float32, 1e-6), (torch.bfloat16, 0.03)])
+def test_an_outlier_costs_every_path_the_same_precision(path: str, dtype: torch.dtype, tolerance: float) -> None:
+    """After a gradient 10^4 times the usual, t-Adam's momentum barely moves; each path's ``m`` stays as
+    close to a float64 loop as its dtype allows (the fused path's move of ``m`` before the kernel
+    once lost a factor 100 here to cancellation)."""
+    generator = torch.Generator().manual_seed(0)
+    grads = [torch.randn(256, generator=generator) * 0.1 + 1.0 for _ in range(60)]
+    grads[40] = grads[40] * 1e4
+    momenta = []
+    for run_dtype, kwargs in ((torch.float64, PATHS["single_tensor"]), (dtype, PATHS[path])):
+        p = torch.zeros(256, dtype=run_dtype)
+        optimizer = DAmsGrad([p], lr=1e-3, k_dof=1.0, **kwargs)
+        for grad in grads:
+            p.grad = grad.to(dtype).to(run_dtype)
+            optimizer.step()
+        momenta.append(optimizer.state[p]["exp_avg"].double())
+    exact, measured = momenta
+    assert ((measured - exact).abs() / exact.abs()).max() < tolerance
