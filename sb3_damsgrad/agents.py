@@ -76,8 +76,12 @@ def swap_optimizer(
     :return: the attribute paths of the optimizers that were swapped
     """
     cls = _resolve(optimizer_class)
+    optimizers = agent_optimizers(model)
+    unknown = sorted(set(only or ()) - set(optimizers))
+    if unknown:
+        raise ValueError(f"only={unknown} names no optimizer of this {type(model).__name__}; it has {sorted(optimizers)}")
     swapped = []
-    for name, old in agent_optimizers(model).items():
+    for name, old in optimizers.items():
         if only is not None and name not in only:
             continue
         if name == ENTROPY_OPTIMIZER and not include_entropy and only is None:

@@ -25,7 +25,8 @@ class VmaxReplacementCallback(BaseCallback):
       ``v_t`` over the optimizer steps since the previous record;
     - with ``diagnostics``: ``damsgrad/<name>_vmax_over_v`` and ``damsgrad/<name>_mean_update``
       (see :func:`second_momentum_diagnostics`);
-    - with ``per_layer``: ``damsgrad/<name>/<parameter name>_replacement_rate``.
+    - with ``per_layer``: ``damsgrad/<name>/<parameter name>_replacement_rate`` (CSV, TensorBoard
+      and the other formats, not the stdout table, which cuts keys to 36 characters).
 
     Counting stays on the parameters' device; the callback syncs once per record. It counts on every
     ``track_every``-th optimizer step (see :class:`DAmsGrad`), which keeps its cost below 1% of SAC's
@@ -77,9 +78,11 @@ class VmaxReplacementCallback(BaseCallback):
         return True
 
     def _on_training_end(self) -> None:
-        # the last window is recorded and dumped, so that short runs show it too
+        # The last window is recorded, and dumped unless the agent already did: a run that ends on a
+        # log_freq boundary records it in _on_step, and no dump of the agent may follow.
         if self.num_timesteps > self._last_record:
             self.record()
+        if any(key.startswith("damsgrad/") for key in self.logger.name_to_value):
             self.logger.dump(self.num_timesteps)
 
     def record(self) -> None:
@@ -94,7 +97,8 @@ class VmaxReplacementCallback(BaseCallback):
             if self.per_layer:
                 for c in counts:
                     name = self._param_names.get(id(c.param), f"param{c.group_index}")
-                    self.logger.record(f"damsgrad/{label}/{name}_replacement_rate", c.rate)
+                    # SB3's stdout table cuts keys to 36 characters, where layer names collide
+                    self.logger.record(f"damsgrad/{label}/{name}_replacement_rate", c.rate, exclude="stdout")
             if self.diagnostics:
                 for key, value in second_momentum_diagnostics(opt).items():
                     self.logger.record(f"damsgrad/{label}_{key}", value)

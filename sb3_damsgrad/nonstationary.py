@@ -35,7 +35,7 @@ from tqdm.auto import tqdm
 
 from sb3_damsgrad.presets import PRESETS
 from sb3_damsgrad.rastrigin import markdown_table
-from sb3_damsgrad.variants import Variant, display_name, expand_variants, parse_variant, timescale
+from sb3_damsgrad.variants import Variant, display_name, expand_variants, parse_variant, timescale, variant_argument
 
 __all__ = [
     "Config",
@@ -450,7 +450,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = Config()
     parser.add_argument("--output-dir", type=Path, default=Path("docs/results/nonstationary"), help="folder for the outputs")
     parser.add_argument(
-        "--variants", nargs="+", default=list(PRESETS), metavar="NAME", help="preset names, optionally as PRESET(beta3=VALUE)"
+        "--variants",
+        nargs="+",
+        type=variant_argument,
+        default=list(PRESETS),
+        metavar="NAME",
+        help="preset names, optionally as PRESET(beta3=VALUE)",
     )
     parser.add_argument(
         "--beta3",

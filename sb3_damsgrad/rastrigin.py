@@ -397,7 +397,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     :param parser: the subcommand's parser
     """
     parser.add_argument("--output-dir", type=Path, default=Path("docs/results/rastrigin"), help="folder for the outputs")
-    parser.add_argument("--variants", nargs="+", default=list(PRESETS), metavar="NAME", help="preset names")
+    parser.add_argument("--variants", nargs="+", choices=list(PRESETS), default=list(PRESETS), metavar="NAME", help="presets")
     parser.add_argument("--trials", type=int, default=60, help="Optuna trials per variant")
     parser.add_argument("--steps", type=int, default=3000, help="optimizer steps per trial")
     parser.add_argument("--seed", type=int, default=0, help="seed of the TPE sampler")

@@ -37,8 +37,8 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from sb3_damsgrad.variants import TORCH_ADAM, Variant, expand_variants
-from sb3_damsgrad.zoo import ENVS, damsgrad_hyperparams
+from sb3_damsgrad.variants import TORCH_ADAM, Variant, expand_variants, variant_argument
+from sb3_damsgrad.zoo import ENVS, damsgrad_hyperparams, zoo_hyperparams
 
 __all__ = ["Run", "RunConfig", "add_arguments", "main", "plan", "report", "run_all"]
 
@@ -533,7 +533,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """
     parser.add_argument("--algos", nargs="+", default=["sac"], help="rl_zoo3 algorithm names")
     parser.add_argument("--envs", nargs="+", default=[ENVS[0]], help="environment ids")
-    parser.add_argument("--variants", nargs="+", default=list(DEFAULT_VARIANTS), help="PRESET, PRESET(beta3=V) or torch-adam")
+    variants_help = "PRESET, PRESET(beta3=V) or torch-adam"
+    parser.add_argument("--variants", nargs="+", type=variant_argument, default=list(DEFAULT_VARIANTS), help=variants_help)
     parser.add_argument("--beta3", nargs="*", type=float, default=[], help="extra td-amsgrad beta3 values to sweep")
     parser.add_argument("--seeds", type=int, default=5, help="number of seeds (0, 1, ...)")
     parser.add_argument("--steps", type=int, default=20_000, help="environment steps per run")
@@ -575,6 +576,13 @@ def main(args: argparse.Namespace) -> int:
         overrides=tuple(args.hyperparams),
         log_freq=args.log_freq,
     )
+    try:  # a misspelt algo or env fails here, before any run starts
+        for algo in args.algos:
+            for env in args.envs:
+                zoo_hyperparams(algo, env)
+    except ValueError as error:
+        print(f"sb3-damsgrad rl: error: {error}", file=sys.stderr)
+        return 2
     config.output_dir.mkdir(parents=True, exist_ok=True)
     variants = expand_variants(args.variants, args.beta3, bases=(PROPOSAL,))
     runs = plan(args.algos, args.envs, variants, list(range(args.seeds)))

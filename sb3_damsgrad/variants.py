@@ -6,6 +6,7 @@ the RL benchmark) are variant names; :func:`expand_variants` adds a ``beta3`` sw
 
 from __future__ import annotations
 
+import argparse
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -16,7 +17,7 @@ import torch
 from sb3_damsgrad.optimizer import DAmsGrad
 from sb3_damsgrad.presets import preset
 
-__all__ = ["TORCH_ADAM", "Variant", "display_name", "expand_variants", "parse_variant", "timescale"]
+__all__ = ["TORCH_ADAM", "Variant", "display_name", "expand_variants", "parse_variant", "timescale", "variant_argument"]
 
 #: the variant name of SB3's own default optimizer, torch.optim.Adam
 TORCH_ADAM = "torch-adam"
@@ -84,6 +85,18 @@ class Variant:
     def folder(self) -> str:
         """A file-system friendly form of the name."""
         return re.sub(r"[^A-Za-z0-9_.-]+", "_", self.name).strip("_")
+
+
+def variant_argument(name: str) -> str:
+    """An argparse ``type`` for a variant name: the name unchanged, or a usage error that explains it.
+
+    :param name: the name given on the command line
+    """
+    try:
+        parse_variant(name)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+    return name
 
 
 def parse_variant(name: str) -> Variant:

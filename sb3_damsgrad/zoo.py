@@ -54,11 +54,15 @@ def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     :param algo: rl_zoo3 algorithm name, e.g. ``"sac"``
     :param env_id: environment id, e.g. ``"InvertedPendulumSwingupBulletEnv-v0"``
     """
-    text = resources.files("rl_zoo3").joinpath("hyperparams", f"{algo}.yml").read_text()
-    table = yaml.load(text, Loader=yaml.UnsafeLoader)  # rl_zoo3 reads its files the same way
+    folder = resources.files("rl_zoo3").joinpath("hyperparams")
+    if not folder.joinpath(f"{algo}.yml").is_file():
+        known = sorted(entry.name.removesuffix(".yml") for entry in folder.iterdir() if entry.name.endswith(".yml"))
+        raise ValueError(f"rl_zoo3 has no hyperparameters for algo={algo!r}; it has {', '.join(known)}")
+    table = yaml.load(folder.joinpath(f"{algo}.yml").read_text(), Loader=yaml.UnsafeLoader)  # as rl_zoo3 reads it
     source = SOURCE_ENV.get(env_id, env_id)
     if source not in table:
-        raise KeyError(f"rl_zoo3 has no {algo} hyperparameters for {source}")
+        bullet = sorted(env for env in table if "Bullet" in env)
+        raise ValueError(f"rl_zoo3 has no {algo} hyperparameters for env={source!r}; its PyBullet ones: {', '.join(bullet)}")
     return dict(table[source])
 
 

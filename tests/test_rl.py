@@ -83,3 +83,23 @@ def test_bootstrap_cis_are_reproducible_and_leave_numpy_alone() -> None:
     assert improvements(scores, "a", 200, seed=0) == improvements(scores, "a", 200, seed=0)
     # the caller's global RNG state is as it was
     np.testing.assert_array_equal(np.random.get_state()[1], before)
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--variants", "tdamsgrad"], "tdamsgrad"),
+        (["--algos", "sacc"], "algo='sacc'"),
+        (["--envs", "InvertedPendulumBulletEnv-v1"], "env='InvertedPendulumBulletEnv-v1'"),
+    ],
+)
+def test_misspelt_options_fail_with_a_message_before_any_run(
+    options: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    try:
+        status = main(["rl", *TINY, *options, "--output-dir", str(tmp_path / "rl")])
+    except SystemExit as exit_:  # argparse's own usage errors
+        status = exit_.code
+    assert status == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "rl").exists()

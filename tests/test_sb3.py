@@ -163,3 +163,31 @@ def test_swap_rejects_bad_hyperparameters_before_changing_the_agent() -> None:
     with pytest.raises(ValueError, match="name"):
         swap_optimizer(model, "rmsprop")
     assert model.policy.optimizer is before and not math.isnan(before.param_groups[0]["lr"])
+
+
+def test_the_last_window_is_written_when_training_ends_on_a_record(tmp_path: Path) -> None:
+    """The run ends on a record (256 = 2 x 128) and SAC dumps nothing more (log_interval): the
+    callback dumps that window itself."""
+    model = make_model("sac", optimizer_class=TdAmsGrad)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(256, log_interval=1000, callback=VmaxReplacementCallback(log_freq=128))
+    table = pd.read_csv(tmp_path / "progress.csv")
+    assert table["damsgrad/actor_replacement_rate"].notna().sum() == 1
+
+
+def test_per_layer_rates_keep_out_of_the_stdout_table(tmp_path: Path) -> None:
+    """SB3's stdout table cuts keys to 36 characters, where PPO's ``mlp_extractor.policy_net.0.weight``
+    and ``.0.bias`` collide; CSV and TensorBoard get every layer."""
+    model = PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu",
+                policy_kwargs=dict(optimizer_class=TdAmsGrad))  # fmt: skip
+    model.set_logger(configure(str(tmp_path), ["stdout", "csv"]))
+    model.learn(128, callback=VmaxReplacementCallback(log_freq=64, per_layer=True))
+    table = pd.read_csv(tmp_path / "progress.csv")
+    assert "damsgrad/policy/mlp_extractor.policy_net.0.bias_replacement_rate" in table.columns
+
+
+def test_swap_names_the_optimizers_an_unknown_only_could_mean() -> None:
+    model = make_model("sac")
+    with pytest.raises(ValueError, match=r"actor\.optimizer"):
+        swap_optimizer(model, "td-amsgrad", only=("actor",))
+    assert type(model.actor.optimizer) is torch.optim.Adam
