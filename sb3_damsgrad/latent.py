@@ -67,7 +67,7 @@ from tqdm.auto import tqdm
 from sb3_damsgrad.nonstationary import make_network
 from sb3_damsgrad.rastrigin import markdown_table
 from sb3_damsgrad.rl import improvements, interval_estimates
-from sb3_damsgrad.variants import Variant, display_name, expand_variants, parse_variant, timescale, variant_argument
+from sb3_damsgrad.variants import Variant, display_name, expand_variants, parse_variant, preset_variant_argument, timescale
 
 __all__ = [
     "GAITS",
@@ -677,7 +677,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--variants",
         nargs="+",
-        type=variant_argument,
+        type=preset_variant_argument,
         default=list(DEFAULT_VARIANTS),
         metavar="NAME",
         help="preset names, optionally as PRESET(beta3=VALUE)",

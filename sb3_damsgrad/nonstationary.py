@@ -35,7 +35,7 @@ from tqdm.auto import tqdm
 
 from sb3_damsgrad.presets import PRESETS
 from sb3_damsgrad.rastrigin import markdown_table
-from sb3_damsgrad.variants import Variant, display_name, expand_variants, parse_variant, timescale, variant_argument
+from sb3_damsgrad.variants import Variant, display_name, expand_variants, parse_variant, preset_variant_argument, timescale
 
 __all__ = [
     "Config",
@@ -452,7 +452,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--variants",
         nargs="+",
-        type=variant_argument,
+        type=preset_variant_argument,
         default=list(PRESETS),
         metavar="NAME",
         help="preset names, optionally as PRESET(beta3=VALUE)",

@@ -119,6 +119,7 @@ class _Bucket:
     t_weight_stack: Tensor
     numels: list[int]
     host_steps: list[float]  # fused path: the values of state_steps, on the host (reading a GPU's would sync)
+    contiguous: bool  # whether every parameter is contiguous
     counters: list[Tensor] = field(default_factory=list)
     counted_steps: int = 0
     scratch: Tensor | None = None
@@ -381,7 +382,8 @@ def _fused_damsgrad(
     params = bucket.params
     device = params[0].device
     # the kernel pairs elements in memory order, so a gradient laid out otherwise than its parameter is copied
-    grads = [_like(p, g) for p, g in zip(params, grads)]
+    if not (bucket.contiguous and all(map(Tensor.is_contiguous, grads))):
+        grads = [_like(p, g) for p, g in zip(params, grads)]
     # torch's fused AMSGrad kernel computes max(v_max, v): scaling v_max by beta3 first makes it d-AmsGrad.
     if beta3 != 1.0:
         torch._foreach_mul_(bucket.max_exp_avg_sqs, _scalar(beta3, device))
@@ -684,6 +686,7 @@ class DAmsGrad(Optimizer):
             t_weight_stack=t_weight_stack,
             numels=[p.numel() for p in params],
             host_steps=torch.stack([s["step"] for s in states]).tolist() if fused else [],
+            contiguous=all(p.is_contiguous() for p in params),
         )
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:

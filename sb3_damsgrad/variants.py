@@ -17,7 +17,16 @@ import torch
 from sb3_damsgrad.optimizer import DAmsGrad
 from sb3_damsgrad.presets import preset
 
-__all__ = ["TORCH_ADAM", "Variant", "display_name", "expand_variants", "parse_variant", "timescale", "variant_argument"]
+__all__ = [
+    "TORCH_ADAM",
+    "Variant",
+    "display_name",
+    "expand_variants",
+    "parse_variant",
+    "preset_variant_argument",
+    "timescale",
+    "variant_argument",
+]
 
 #: the variant name of SB3's own default optimizer, torch.optim.Adam
 TORCH_ADAM = "torch-adam"
@@ -87,16 +96,28 @@ class Variant:
         return re.sub(r"[^A-Za-z0-9_.-]+", "_", self.name).strip("_")
 
 
-def variant_argument(name: str) -> str:
+def variant_argument(name: str, torch_adam: bool = True) -> str:
     """An argparse ``type`` for a variant name: the name unchanged, or a usage error that explains it.
 
     :param name: the name given on the command line
+    :param torch_adam: whether ``torch-adam`` is accepted (the RL benchmark trains SB3's own Adam; the
+        other experiments run DAmsGrad presets only)
     """
     try:
-        parse_variant(name)
+        variant = parse_variant(name)
     except ValueError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
+    if variant.preset == TORCH_ADAM and not torch_adam:
+        raise argparse.ArgumentTypeError("torch-adam is for `sb3-damsgrad rl`; here the variants are DAmsGrad presets")
     return name
+
+
+def preset_variant_argument(name: str) -> str:
+    """:func:`variant_argument` without ``torch-adam``.
+
+    :param name: the name given on the command line
+    """
+    return variant_argument(name, torch_adam=False)
 
 
 def parse_variant(name: str) -> Variant:
