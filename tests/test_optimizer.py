@@ -362,20 +362,25 @@ def test_t_momentum_leaves_the_callers_denormal_setting_alone(flush: bool) -> No
 
 
 def test_gradients_may_come_and_go_and_groups_be_added_without_tracking(path: str) -> None:
-    a, b = torch.zeros(3, requires_grad=True), torch.zeros(2, requires_grad=True)
+    """Tensors with different step counts then share a step (the fused path groups them by count)."""
+    a, b = torch.zeros(3, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)
     optimizer = DAmsGrad([a, b], lr=0.1, k_dof=1.0, **PATHS[path])
-    twin_a = a.detach().clone()
-    twin = DAmsGrad([twin_a], lr=0.1, k_dof=1.0, **PATHS[path])
-    for step in range(4):
-        a.grad, b.grad, twin_a.grad = torch.ones(3), None if step % 2 else torch.ones(2), torch.ones(3)
+    twin_a, twin_b = a.clone(), b.clone()
+    twins = [DAmsGrad([t], lr=0.1, k_dof=1.0, **PATHS[path]) for t in (twin_a, twin_b)]
+    generator = torch.Generator().manual_seed(3)
+    for step in range(6):
+        grad_a, grad_b = torch.randn(3, generator=generator, dtype=torch.float64), torch.randn(2, dtype=torch.float64)
+        a.grad, twin_a.grad = grad_a, grad_a.clone()
+        b.grad = twin_b.grad = None if step in (1, 2) else grad_b
         optimizer.step()
-        twin.step()
-    optimizer.add_param_group(dict(params=[torch.zeros(1, requires_grad=True)]))
-    a.grad, twin_a.grad = torch.ones(3), torch.ones(3)
-    optimizer.step()
-    twin.step()
-    assert torch.equal(a, twin_a)
-    assert optimizer.state[b]["step"].item() == 2
+        twins[0].step()
+        if b.grad is not None:
+            twins[1].step()
+        if step == 3:
+            optimizer.add_param_group(dict(params=[torch.zeros(1, requires_grad=True)]))
+    assert optimizer.state[b]["step"].item() == 4
+    torch.testing.assert_close(a, twin_a, rtol=1e-14, atol=0)
+    torch.testing.assert_close(b, twin_b, rtol=1e-14, atol=0)
 
 
 def test_half_precision_t_momentum_agrees_on_every_path(path: str) -> None:
