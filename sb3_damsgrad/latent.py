@@ -67,7 +67,7 @@ from tqdm.auto import tqdm
 from sb3_damsgrad.nonstationary import make_network
 from sb3_damsgrad.rastrigin import markdown_table
 from sb3_damsgrad.rl import improvements, interval_estimates
-from sb3_damsgrad.variants import Variant, display_name, expand_variants, parse_variant, preset_variant_argument, timescale
+from sb3_damsgrad.variants import Variant, add_variant_options, display_name, expand_variants, parse_variant, timescale
 
 __all__ = [
     "GAITS",
@@ -674,22 +674,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """
     defaults, data = Config(), DataConfig()
     parser.add_argument("--output-dir", type=Path, default=Path("docs/results/latent"), help="folder for the outputs")
-    parser.add_argument(
-        "--variants",
-        nargs="+",
-        type=preset_variant_argument,
-        default=list(DEFAULT_VARIANTS),
-        metavar="NAME",
-        help="preset names, optionally as PRESET(beta3=VALUE)",
-    )
-    parser.add_argument(
-        "--beta3",
-        nargs="*",
-        type=float,
-        default=list(EXTRA_BETA3),
-        metavar="BETA3",
-        help="extra beta3 values, each added as a td-AmsGrad variant (none: give the option alone)",
-    )
+    add_variant_options(parser, DEFAULT_VARIANTS, EXTRA_BETA3, swept="a td-AmsGrad variant")
     parser.add_argument("--seeds", nargs="+", type=int, default=list(range(10)), help="one run per seed and variant")
     parser.add_argument("--updates", type=int, default=defaults.updates, help="optimizer updates per run")
     parser.add_argument("--eval-every", type=int, default=defaults.eval_every, help="updates between held-out evaluations")

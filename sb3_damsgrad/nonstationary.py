@@ -35,7 +35,7 @@ from tqdm.auto import tqdm
 
 from sb3_damsgrad.presets import PRESETS
 from sb3_damsgrad.rastrigin import markdown_table
-from sb3_damsgrad.variants import Variant, display_name, expand_variants, parse_variant, preset_variant_argument, timescale
+from sb3_damsgrad.variants import Variant, add_variant_options, display_name, expand_variants, parse_variant, timescale
 
 __all__ = [
     "Config",
@@ -449,22 +449,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """
     defaults = Config()
     parser.add_argument("--output-dir", type=Path, default=Path("docs/results/nonstationary"), help="folder for the outputs")
-    parser.add_argument(
-        "--variants",
-        nargs="+",
-        type=preset_variant_argument,
-        default=list(PRESETS),
-        metavar="NAME",
-        help="preset names, optionally as PRESET(beta3=VALUE)",
-    )
-    parser.add_argument(
-        "--beta3",
-        nargs="*",
-        type=float,
-        default=list(EXTRA_BETA3),
-        metavar="BETA3",
-        help="extra beta3 values, each added as d-AmsGrad and td-AmsGrad variants (none: give the option alone)",
-    )
+    add_variant_options(parser, list(PRESETS), EXTRA_BETA3, swept="d-AmsGrad and td-AmsGrad variants")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="one run per seed and variant")
     parser.add_argument("--steps", type=int, default=defaults.steps_per_phase, help="optimizer updates per phase")
     parser.add_argument("--scales", nargs="+", type=float, default=list(defaults.scales), help="target scale of each phase")

@@ -77,6 +77,8 @@ def validate_hyperparameters(group: dict[str, Any]) -> None:
     weight_decay = group["weight_decay"]
     if not _is_number(weight_decay) or not 0.0 <= weight_decay < math.inf:
         raise ValueError(f"Invalid weight_decay={weight_decay!r}: it must be finite and >= 0")
+    if group.get("foreach") and group.get("fused"):
+        raise ValueError("foreach=True and fused=True cannot be set together")
 
 
 @dataclass
@@ -282,6 +284,8 @@ def _single_tensor_damsgrad(
     k_dof: float,
     track: bool,
 ) -> None:
+    # in float32 for half-precision tensors, as on the other paths: k_dof * d alone can exceed float16
+    acc_dtype = _accumulation_dtype(bucket.params[0].dtype)
     for i, param in enumerate(bucket.params):
         grad = grads[i]
         exp_avg = bucket.exp_avgs[i]
@@ -295,8 +299,6 @@ def _single_tensor_damsgrad(
             exp_avg.lerp_(grad, 1 - beta1)
         else:
             t_weight = bucket.t_weights[i]
-            # in float32 for half-precision tensors, as on the other paths: k_dof * d alone can exceed float16
-            acc_dtype = _accumulation_dtype(param.dtype)
             d = grad.numel()
             diff = grad.to(acc_dtype) - exp_avg
             sq_dist = diff.square_().div_(exp_avg_sq.to(acc_dtype) + eps).sum()
@@ -399,14 +401,12 @@ def _fused_damsgrad(
         alone: list[int] = []
         if device.type == "cpu" and max(bucket.numels) > _CHUNK:
             # A large CPU tensor steps on its own with beta_w as the kernel's beta1, which saves a pass
-            # over m. The kernel divides lr by 1 - beta_w**t; multiplying it in restores 1 - beta1**t.
-            # Reading beta_w costs no device sync on the CPU.
+            # over m. Reading beta_w costs no device sync on the CPU.
             factors = beta_w.tolist()
             for i, n in enumerate(bucket.numels):
                 # beta_w = 1 (w = 0: an infinite distance) would make that correction 0 / 0
                 if n > _CHUNK and factors[i] < 1.0:
-                    step = bucket.host_steps[i]
-                    correction = (1.0 - factors[i] ** step) / (1.0 - beta1**step)
+                    correction = _bias_correction_ratio(factors[i], beta1, bucket.host_steps[i])
                     _fused_adam(bucket, grads, [i], lr=lr * correction, beta1=factors[i], **kernel)
                     alone.append(i)
         rest = [i for i in everything if i not in alone] if alone else everything
@@ -420,16 +420,22 @@ def _fused_damsgrad(
             exp_avgs = [bucket.exp_avgs[i] for i in rest] if alone else bucket.exp_avgs
             rest_grads = [decayed_grads[i] for i in rest] if alone else decayed_grads
             torch._foreach_lerp_(exp_avgs, rest_grads, pre_weights)
-            # the kernel divides lr by 1 - b**t: each step count gets the lr that makes that 1 - beta1**t
+            # the lr's correction depends on the step count
             by_step: dict[float, list[int]] = {}
             for i in rest:
                 by_step.setdefault(bucket.host_steps[i], []).append(i)
             for step, indices in by_step.items():
-                correction = (1.0 - _KERNEL_BETA1**step) / (1.0 - beta1**step)
+                correction = _bias_correction_ratio(_KERNEL_BETA1, beta1, step)
                 _fused_adam(bucket, grads, indices, lr=lr * correction, beta1=_KERNEL_BETA1, **kernel)
         del decayed_grads
     if track:
         _count_replacements(bucket.counters, bucket.exp_avg_sqs, bucket.max_exp_avg_sqs)
+
+
+def _bias_correction_ratio(kernel_beta1: float, beta1: float, step: float) -> float:
+    """``(1 - kernel_beta1**t) / (1 - beta1**t)``: torch's kernel divides ``lr`` by the first, so ``lr``
+    times this ratio divides the step by the second, the bias correction of the paper's ``beta1``."""
+    return (1.0 - kernel_beta1**step) / (1.0 - beta1**step)
 
 
 def _like(param: Tensor, tensor: Tensor) -> Tensor:
@@ -506,8 +512,6 @@ class DAmsGrad(Optimizer):
         track_replacements: bool = False,
         track_every: int = 1,
     ) -> None:
-        if foreach and fused:
-            raise ValueError("foreach=True and fused=True cannot be set together")
         defaults = dict(
             lr=lr,
             betas=tuple(betas) if isinstance(betas, (tuple, list)) else betas,
@@ -537,8 +541,6 @@ class DAmsGrad(Optimizer):
         """
         merged = {**self.defaults, **{k: v for k, v in param_group.items() if k != "params"}}
         validate_hyperparameters(merged)
-        if merged["foreach"] and merged["fused"]:
-            raise ValueError("foreach=True and fused=True cannot be set together")
         params = param_group["params"]
         # a generator could be read only once: torch's Optimizer takes a list too
         param_group["params"] = params = [params] if isinstance(params, Tensor) else list(params)
@@ -721,7 +723,6 @@ class DAmsGrad(Optimizer):
                     state["max_exp_avg_sq"] = state["exp_avg_sq"].clone(memory_format=torch.preserve_format)
                 if "t_weight" not in state:
                     state["t_weight"] = torch.tensor(beta1 / (1 - beta1), dtype=p.dtype, device=p.device)
-        self._drop_cache()
 
     @staticmethod
     def _check_loadable(index: int, saved: dict[str, Any], kept: dict[str, Any], states: dict[Any, Any]) -> None:

@@ -20,6 +20,7 @@ from sb3_damsgrad.presets import preset
 __all__ = [
     "TORCH_ADAM",
     "Variant",
+    "add_variant_options",
     "display_name",
     "expand_variants",
     "parse_variant",
@@ -118,6 +119,33 @@ def preset_variant_argument(name: str) -> str:
     :param name: the name given on the command line
     """
     return variant_argument(name, torch_adam=False)
+
+
+def add_variant_options(parser: argparse.ArgumentParser, variants: Sequence[str], beta3: Sequence[float], swept: str) -> None:
+    """The ``--variants`` and ``--beta3`` options of an experiment on DAmsGrad presets (read them with
+    :func:`expand_variants`).
+
+    :param parser: the experiment's parser
+    :param variants: the default variant names
+    :param beta3: the default extra ``beta3`` values
+    :param swept: what each extra ``beta3`` is added as, for the help text, e.g. ``"a td-AmsGrad variant"``
+    """
+    parser.add_argument(
+        "--variants",
+        nargs="+",
+        type=preset_variant_argument,
+        default=list(variants),
+        metavar="NAME",
+        help="preset names, optionally as PRESET(beta3=VALUE)",
+    )
+    parser.add_argument(
+        "--beta3",
+        nargs="*",
+        type=float,
+        default=list(beta3),
+        metavar="BETA3",
+        help=f"extra beta3 values, each added as {swept} (none: give the option alone)",
+    )
 
 
 def parse_variant(name: str) -> Variant:
