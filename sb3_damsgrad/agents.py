@@ -13,6 +13,7 @@ import torch
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.save_util import recursive_getattr, recursive_setattr
 
+from sb3_damsgrad.optimizer import DAmsGrad
 from sb3_damsgrad.presets import preset
 
 __all__ = ["ENTROPY_OPTIMIZER", "agent_optimizers", "optimizer_label", "swap_optimizer"]
@@ -80,23 +81,45 @@ def swap_optimizer(
     unknown = sorted(set(only or ()) - set(optimizers))
     if unknown:
         raise ValueError(f"only={unknown} names no optimizer of this {type(model).__name__}; it has {sorted(optimizers)}")
-    swapped = []
-    for name, old in optimizers.items():
-        if only is not None and name not in only:
-            continue
-        if name == ENTROPY_OPTIMIZER and not include_entropy and only is None:
-            continue
+    todo = [
+        name for name in optimizers if (name in only if only is not None else include_entropy or name != ENTROPY_OPTIMIZER)
+    ]
+    policy_wide = [name for name in optimizers if name != ENTROPY_OPTIMIZER]
+    kept = [name for name in policy_wide if name not in todo]
+    if kept and len(kept) < len(policy_wide):
+        # SB3 keeps one optimizer_class per policy and rebuilds all of these from it on load
+        raise ValueError(
+            f"only={list(only or ())} swaps some of {policy_wide} but not {kept}: Algo.load would rebuild "
+            f"them all as one class; swap them all, or only {ENTROPY_OPTIMIZER!r}"
+        )
+    for name in todo:
+        old = optimizers[name]
         groups = [{"params": group["params"], "lr": group["lr"]} for group in old.param_groups]
         new = cls(groups, **optimizer_kwargs)
-        state = old.state_dict()
-        new.load_state_dict(state)
-        for group in new.param_groups:  # the caller's hyperparameters (validated by cls above) win over the loaded ones
-            group.update({k: v for k, v in optimizer_kwargs.items() if k in group})
+        new.load_state_dict(old.state_dict())
+        for group in new.param_groups:
+            group.update(_own_hyperparameters(cls, group, optimizer_kwargs, keep_loaded=type(old) is cls))
         recursive_setattr(model, name, new)
-        swapped.append(name)
-    if any(name != ENTROPY_OPTIMIZER for name in swapped):
+    if any(name != ENTROPY_OPTIMIZER for name in todo):
         _remember_in_policy(model, cls, optimizer_kwargs)
-    return swapped
+    return todo
+
+
+def _own_hyperparameters(
+    cls: type[torch.optim.Optimizer], group: dict[str, Any], optimizer_kwargs: dict[str, Any], keep_loaded: bool
+) -> dict[str, Any]:
+    """What a param group loaded from the old optimizer must take from the new one.
+
+    The caller's hyperparameters (validated by ``cls`` already) always win. Loading another class's
+    state keeps its ``beta3`` and ``k_dof`` (a saved DAmsGrad's win over the constructor's, which is
+    right for resuming), so a swap to another class puts back the ones that class stands for, with
+    ``beta3`` of the Adam presets following the loaded ``beta2``.
+    """
+    own = {key: value for key, value in optimizer_kwargs.items() if key in group}
+    if keep_loaded or not issubclass(cls, DAmsGrad):
+        return own
+    defaults = cls([torch.zeros(1)], **{"betas": group["betas"], **optimizer_kwargs}).defaults
+    return {"beta3": defaults["beta3"], "k_dof": defaults["k_dof"], **own}
 
 
 def _remember_in_policy(model: BaseAlgorithm, cls: type[torch.optim.Optimizer], optimizer_kwargs: dict[str, Any]) -> None:

@@ -22,13 +22,16 @@ class VmaxReplacementCallback(BaseCallback):
     swapped) the SB3 logger gets, every ``log_freq`` environment steps:
 
     - ``damsgrad/<name>_replacement_rate``: fraction of elements whose ``v_max`` was replaced by
-      ``v_t`` over the optimizer steps since the previous record;
+      ``v_t`` over the optimizer steps since the logger last wrote it out (SB3's logger keeps one
+      value per key until it dumps, so records between two dumps are merged, not overwritten);
     - with ``diagnostics``: ``damsgrad/<name>_vmax_over_v`` and ``damsgrad/<name>_mean_update``
       (see :func:`second_momentum_diagnostics`);
     - with ``per_layer``: ``damsgrad/<name>/<parameter name>_replacement_rate`` (CSV, TensorBoard
       and the other formats, not the stdout table, which cuts keys to 36 characters).
 
-    Counting stays on the parameters' device; the callback syncs once per record. It counts on every
+    SB3 trains once more after the last environment step: that update's rates are recorded and
+    dumped when training ends. Counting stays on the parameters' device; the callback syncs once per
+    record. It counts on every
     ``track_every``-th optimizer step (see :class:`DAmsGrad`), which keeps its cost below 1% of SAC's
     throughput on a CPU; ``track_every=1`` counts every step (about 3%). Usable from an RL Zoo YAML:
     ``callback: [sb3_damsgrad.VmaxReplacementCallback: {log_freq: 1000}]``.
@@ -55,6 +58,7 @@ class VmaxReplacementCallback(BaseCallback):
         self.optimizers: dict[str, DAmsGrad] = {}
         self._param_names: dict[int, str] = {}
         self._last_record = 0
+        self._undumped: dict[str, tuple[int, int]] = {}
 
     def _on_training_start(self) -> None:
         self.optimizers = {
@@ -69,6 +73,7 @@ class VmaxReplacementCallback(BaseCallback):
         if log_ent_coef is not None:
             self._param_names[id(log_ent_coef)] = "log_ent_coef"
         self._last_record = self.num_timesteps
+        self._undumped = {}
         if self.verbose >= 1:
             print(f"VmaxReplacementCallback: tracking {sorted(self.optimizers) or 'no DAmsGrad optimizer'}")
 
@@ -78,30 +83,46 @@ class VmaxReplacementCallback(BaseCallback):
         return True
 
     def _on_training_end(self) -> None:
-        # The last window is recorded, and dumped unless the agent already did: a run that ends on a
-        # log_freq boundary records it in _on_step, and no dump of the agent may follow.
-        if self.num_timesteps > self._last_record:
-            self.record()
+        # the agent trained after the last _on_step, and may dump nothing more
+        self.record()
         if any(key.startswith("damsgrad/") for key in self.logger.name_to_value):
             self.logger.dump(self.num_timesteps)
 
     def record(self) -> None:
-        """Record the rates since the previous record into the logger (and reset the counters)."""
+        """Record the rates counted since the logger's last dump into the logger (and reset the counters)."""
         self._last_record = self.num_timesteps
         for label, opt in self.optimizers.items():
             counts = opt.replacement_counts(reset=True)
-            total = sum(c.total for c in counts)
-            if total == 0:
+            key = f"damsgrad/{label}_replacement_rate"
+            rate = self._rate_since_dump(key, sum(c.replaced for c in counts), sum(c.total for c in counts))
+            if rate is None:
                 continue
-            self.logger.record(f"damsgrad/{label}_replacement_rate", sum(c.replaced for c in counts) / total)
+            self.logger.record(key, rate)
             if self.per_layer:
                 for c in counts:
                     name = self._param_names.get(id(c.param), f"param{c.group_index}")
-                    # SB3's stdout table cuts keys to 36 characters, where layer names collide
-                    self.logger.record(f"damsgrad/{label}/{name}_replacement_rate", c.rate, exclude="stdout")
+                    layer_key = f"damsgrad/{label}/{name}_replacement_rate"
+                    layer_rate = self._rate_since_dump(layer_key, c.replaced, c.total)
+                    if layer_rate is not None:
+                        # SB3's stdout table cuts keys to 36 characters, where layer names collide
+                        self.logger.record(layer_key, layer_rate, exclude="stdout")
             if self.diagnostics:
                 for key, value in second_momentum_diagnostics(opt).items():
                     self.logger.record(f"damsgrad/{label}_{key}", value)
+
+    def _rate_since_dump(self, key: str, replaced: int, total: int) -> float | None:
+        """The rate of ``key`` over this window and every earlier one the logger has not dumped yet.
+
+        :param key: the logger key
+        :param replaced: elements replaced in this window
+        :param total: elements counted in this window
+        :return: the rate, or ``None`` while nothing was counted since the last dump
+        """
+        if key in self.logger.name_to_value:  # recorded before, not dumped since
+            earlier_replaced, earlier_total = self._undumped.get(key, (0, 0))
+            replaced, total = replaced + earlier_replaced, total + earlier_total
+        self._undumped[key] = (replaced, total)
+        return replaced / total if total else None
 
 
 @torch.no_grad()

@@ -12,6 +12,12 @@ module wraps each sampler so that it also samples ``beta3`` and ``k_dof`` and tr
 The search: ``1 - beta3`` log-uniform in [1e-6, 1e-2] (trial parameter ``one_minus_beta3``) and
 ``k_dof`` log-uniform in [0.1, 100] (t-Adam's momentum: the t-variants), on top of rl_zoo3's own
 space for the algorithm.
+
+Re-training a trial (``--storage S --study-name N --trial-id K``, or the best trial without
+``--trial-id``) goes through rl_zoo3's ``HYPERPARAMS_CONVERTER``, which this module wraps too: with
+``--gym-packages sb3_damsgrad.tuning`` on that command as well, the trial's ``one_minus_beta3`` and
+``k_dof`` become the same d-AmsGrad optimizer it was tuned with (without it, rl_zoo3 fails on the
+unknown ``one_minus_beta3``). rl_zoo3 ignores ``--trial-id 0``: it tests the id for truth.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from sb3_damsgrad.zoo import ON_POLICY_ALGOS
 __all__ = ["install", "sample_optimizer_params"]
 
 _Sampler = Callable[[optuna.Trial, int, int, dict[str, Any]], dict[str, Any]]
+_Converter = Callable[[dict[str, Any]], dict[str, Any]]
 
 
 def sample_optimizer_params(trial: optuna.Trial) -> dict[str, float]:
@@ -39,30 +46,61 @@ def sample_optimizer_params(trial: optuna.Trial) -> dict[str, float]:
     """
     one_minus_beta3 = trial.suggest_float("one_minus_beta3", 1e-6, 1e-2, log=True)
     k_dof = trial.suggest_float("k_dof", 0.1, 100.0, log=True)
+    return _optimizer_params(one_minus_beta3, k_dof)
+
+
+def _optimizer_params(one_minus_beta3: float, k_dof: float) -> dict[str, float]:
     return {"beta3": 1.0 - one_minus_beta3, "k_dof": k_dof}
+
+
+def _with_damsgrad(hyperparams: dict[str, Any], optimizer_params: dict[str, float], on_policy: bool) -> dict[str, Any]:
+    """``hyperparams`` with DAmsGrad in its ``policy_kwargs`` (a dict, as rl_zoo3's samplers and converters give)."""
+    optimizer_kwargs: dict[str, Any] = dict(optimizer_params)
+    if on_policy:
+        optimizer_kwargs["eps"] = 1e-5  # what SB3's ActorCriticPolicy gives torch Adam
+    policy_kwargs = dict(hyperparams.get("policy_kwargs", {}))
+    policy_kwargs.update(optimizer_class=DAmsGrad, optimizer_kwargs=optimizer_kwargs)
+    return {**hyperparams, "policy_kwargs": policy_kwargs}
 
 
 def _with_optimizer(sampler: _Sampler, on_policy: bool) -> _Sampler:
     @functools.wraps(sampler)
     def sample(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]) -> dict[str, Any]:
         hyperparams = sampler(trial, n_actions, n_envs, additional_args)
-        optimizer_kwargs: dict[str, Any] = sample_optimizer_params(trial)
-        if on_policy:
-            optimizer_kwargs["eps"] = 1e-5  # what SB3's ActorCriticPolicy gives torch Adam
-        policy_kwargs = dict(hyperparams.get("policy_kwargs", {}))
-        policy_kwargs.update(optimizer_class=DAmsGrad, optimizer_kwargs=optimizer_kwargs)
-        return {**hyperparams, "policy_kwargs": policy_kwargs}
+        return _with_damsgrad(hyperparams, sample_optimizer_params(trial), on_policy)
 
     sample.damsgrad = True  # type: ignore[attr-defined]
     return sample
 
 
+def _converting_optimizer(converter: _Converter, on_policy: bool) -> _Converter:
+    """The converter of a trial's params (``rl_zoo3 train --trial-id``): ``one_minus_beta3``, ``k_dof`` -> DAmsGrad."""
+
+    @functools.wraps(converter)
+    def convert(params: dict[str, Any]) -> dict[str, Any]:
+        if "one_minus_beta3" not in params and "k_dof" not in params:
+            return converter(params)  # a trial tuned without this module: rl_zoo3's optimizer, as it was tuned
+        params = dict(params)
+        optimizer_params = _optimizer_params(params.pop("one_minus_beta3"), params.pop("k_dof"))
+        return _with_damsgrad(converter(params), optimizer_params, on_policy)
+
+    convert.damsgrad = True  # type: ignore[attr-defined]
+    return convert
+
+
 def install() -> None:
-    """Wrap every sampler of rl_zoo3 once (importing this module does it)."""
+    """Wrap every sampler of rl_zoo3, and the converter of its trials' params, once (importing this module does it)."""
     samplers: dict[str, _Sampler] = hyperparams_opt.HYPERPARAMS_SAMPLER  # type: ignore[assignment]
+    converters: dict[str, _Converter] = hyperparams_opt.HYPERPARAMS_CONVERTER  # type: ignore[assignment]
     for algo, sampler in list(samplers.items()):
-        if algo != "ars" and not getattr(sampler, "damsgrad", False):
-            samplers[algo] = _with_optimizer(sampler, on_policy=algo in ON_POLICY_ALGOS)
+        if algo == "ars":
+            continue
+        on_policy = algo in ON_POLICY_ALGOS
+        if not getattr(sampler, "damsgrad", False):
+            samplers[algo] = _with_optimizer(sampler, on_policy)
+        converter = converters.get(algo)
+        if converter is not None and not getattr(converter, "damsgrad", False):
+            converters[algo] = _converting_optimizer(converter, on_policy)
 
 
 install()

@@ -41,9 +41,15 @@ SOURCE_ENV = {"InvertedPendulumBulletEnv-v0": "InvertedPendulumSwingupBulletEnv-
 #: every variant a YAML set can be written for
 VARIANTS = (TORCH_ADAM, *PRESETS)
 #: algorithms whose entropy coefficient has its own, hard-coded Adam
-ENTROPY_ALGOS = ("sac", "tqc")
+ENTROPY_ALGOS = ("sac", "tqc", "crossq")
 #: on-policy algorithms, whose ActorCriticPolicy gives torch Adam eps=1e-5
 ON_POLICY_ALGOS = ("ppo", "a2c", "trpo", "ppo_lstm", "ppo_mask")
+#: what SB3 gives torch Adam beyond torch's defaults, by algorithm: the variants get the same, so
+#: that only the optimizer changes (CrossQ's policy sets beta1 = 0.5 for Adam only)
+SB3_ADAM_KWARGS: dict[str, tuple[str, ...]] = {
+    **{algo: ("eps=1e-5",) for algo in ON_POLICY_ALGOS},
+    "crossq": ("betas=(0.5, 0.999)",),
+}
 DEFAULT_VARIANT = "td-amsgrad"
 DEFAULT_LOG_FREQ = 1000
 
@@ -66,14 +72,12 @@ def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     return dict(table[source])
 
 
-def policy_kwargs_string(
-    zoo_policy_kwargs: str | None, variant: str, on_policy: bool, beta3: float | None = None
-) -> str | None:
+def policy_kwargs_string(zoo_policy_kwargs: str | None, variant: str, algo: str, beta3: float | None = None) -> str | None:
     """The ``policy_kwargs`` string of a variant: rl_zoo3's, plus the optimizer.
 
     :param zoo_policy_kwargs: rl_zoo3's string, e.g. ``"dict(net_arch=[400, 300])"``, or ``None``
     :param variant: a name from :data:`VARIANTS`
-    :param on_policy: keep SB3's ``eps=1e-5``, which ActorCriticPolicy gives torch Adam only
+    :param algo: rl_zoo3 algorithm name, for what SB3 gives torch Adam there (:data:`SB3_ADAM_KWARGS`)
     :param beta3: a ``beta3`` other than the preset's
     """
     if variant == TORCH_ADAM:
@@ -82,7 +86,7 @@ def policy_kwargs_string(
     if not (inner.startswith("dict(") and inner.endswith(")")):
         raise ValueError(f"cannot extend policy_kwargs={zoo_policy_kwargs!r}: expected 'dict(...)'")
     extra = f"optimizer_class=__import__('sb3_damsgrad').{PRESETS[variant].__name__}"
-    optimizer_kwargs = ["eps=1e-5"] if on_policy else []
+    optimizer_kwargs = list(SB3_ADAM_KWARGS.get(algo, ()))
     if beta3 is not None:
         optimizer_kwargs.append(f"beta3={beta3!r}")
     if optimizer_kwargs:
@@ -100,7 +104,7 @@ def damsgrad_hyperparams(
 ) -> dict[str, Any]:
     """rl_zoo3's hyperparameters with only the optimizer changed, and the replacement callback on.
 
-    For SAC and TQC the entropy-coefficient optimizer is swapped to the same variant by
+    For SAC, TQC and CrossQ the entropy-coefficient optimizer is swapped to the same variant by
     :class:`~sb3_damsgrad.SwapOptimizerCallback`, so the whole agent uses one optimizer.
 
     :param algo: rl_zoo3 algorithm name
@@ -112,9 +116,11 @@ def damsgrad_hyperparams(
     if variant not in VARIANTS:
         raise ValueError(f"Unknown variant={variant!r}; choose one of {list(VARIANTS)}")
     params = zoo_hyperparams(algo, env_id)
-    kwargs = policy_kwargs_string(params.get("policy_kwargs"), variant, algo in ON_POLICY_ALGOS, beta3)
+    kwargs = policy_kwargs_string(params.get("policy_kwargs"), variant, algo, beta3)
     if kwargs is not None:
         params["policy_kwargs"] = kwargs
+    if algo == "a2c" and variant == TORCH_ADAM:
+        params["use_rms_prop"] = False  # SB3's A2C defaults to RMSprop, which is not the Adam this baseline names
     if variant != TORCH_ADAM:
         callbacks: list[Any] = []
         if algo in ENTROPY_ALGOS:

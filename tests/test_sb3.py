@@ -175,6 +175,49 @@ def test_the_last_window_is_written_when_training_ends_on_a_record(tmp_path: Pat
     assert table["damsgrad/actor_replacement_rate"].notna().sum() == 1
 
 
+def count_windows(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int, int]]:
+    """Spy on every counted window: ``(replaced, total)`` of each ``replacement_counts(reset=True)``."""
+    windows: list[tuple[int, int]] = []
+    original = DAmsGrad.replacement_counts
+
+    def spy(self: DAmsGrad, reset: bool = True) -> Any:
+        counts = original(self, reset)
+        if reset and sum(c.total for c in counts):
+            windows.append((sum(c.replaced for c in counts), sum(c.total for c in counts)))
+        return counts
+
+    monkeypatch.setattr(DAmsGrad, "replacement_counts", spy)
+    return windows
+
+
+def test_the_update_after_the_last_step_is_logged(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """PPO trains after its last rollout (192 = 3 x 64, on a record): each of the 3 train() calls
+    reaches the log, the last one through the callback's dump at training end."""
+    windows = count_windows(monkeypatch)
+    model = PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu",
+                policy_kwargs=dict(optimizer_class=TdAmsGrad))  # fmt: skip
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(192, callback=VmaxReplacementCallback(log_freq=64, track_every=1))
+    rates = pd.read_csv(tmp_path / "progress.csv")["damsgrad/policy_replacement_rate"].dropna().to_list()
+    assert len(windows) == 3
+    assert rates == pytest.approx([replaced / total for replaced, total in windows], rel=1e-12)
+
+
+def test_records_between_two_dumps_are_merged(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """SB3's logger keeps one value per key until it dumps: with log_freq far below the dump interval
+    the dumped rate covers every window since the previous dump, not only the last one."""
+    windows = count_windows(monkeypatch)
+    model = make_model("sac", optimizer_class=TdAmsGrad)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(256, log_interval=1000, callback=VmaxReplacementCallback(log_freq=32, track_every=1, per_layer=True))
+    table = pd.read_csv(tmp_path / "progress.csv")
+    assert len(windows) > 4 and len(table) == 1  # the actor's and critic's windows, one dump at the end
+    actor, critic = (table[f"damsgrad/{label}_replacement_rate"].item() for label in ("actor", "critic"))
+    merged = [sum(r for r, _ in windows[i::2]) / sum(t for _, t in windows[i::2]) for i in (0, 1)]
+    assert (actor, critic) == pytest.approx(merged, rel=1e-12)
+    assert table.filter(like="damsgrad/actor/").notna().all(axis=None)
+
+
 def test_per_layer_rates_keep_out_of_the_stdout_table(tmp_path: Path) -> None:
     """SB3's stdout table cuts keys to 36 characters, where PPO's ``mlp_extractor.policy_net.0.weight``
     and ``.0.bias`` collide; CSV and TensorBoard get every layer."""
@@ -191,3 +234,33 @@ def test_swap_names_the_optimizers_an_unknown_only_could_mean() -> None:
     with pytest.raises(ValueError, match=r"actor\.optimizer"):
         swap_optimizer(model, "td-amsgrad", only=("actor",))
     assert type(model.actor.optimizer) is torch.optim.Adam
+
+
+@pytest.mark.parametrize("name", ["t-adam", "adam", "amsgrad", "d-amsgrad"])
+def test_a_swap_to_another_preset_takes_its_beta3_and_k_dof(name: str) -> None:
+    """Loading a TdAmsGrad's state keeps its beta3 and k_dof (right for resuming); a swap to another
+    preset must end on that preset's, with beta3 = beta2 at the Adam end."""
+    model = make_model("ppo", optimizer_class=TdAmsGrad, optimizer_kwargs=dict(betas=(0.9, 0.99)))
+    model.learn(64)
+    swap_optimizer(model, name)
+    group = model.policy.optimizer.param_groups[0]
+    expected = {"t-adam": (0.99, 1.0), "adam": (0.99, math.inf), "amsgrad": (1.0, math.inf), "d-amsgrad": (0.99999, math.inf)}
+    assert (group["beta3"], group["k_dof"]) == expected[name] and group["betas"] == (0.9, 0.99)
+    swap_optimizer(model, name, beta3=0.9995)
+    assert model.policy.optimizer.param_groups[0]["beta3"] == 0.9995
+
+
+def test_a_swap_from_adam_with_another_beta2_ends_at_the_adam_end() -> None:
+    model = make_model("sac", optimizer_kwargs=dict(betas=(0.9, 0.99)))
+    model.learn(64)
+    swap_optimizer(model, "t-adam")
+    assert all(opt.param_groups[0]["beta3"] == 0.99 for opt in (model.actor.optimizer, model.critic.optimizer))
+
+
+def test_a_swap_of_part_of_a_policy_is_refused_before_anything_changes() -> None:
+    """SB3 keeps one optimizer_class per policy: Algo.load would rebuild the critic with the actor's class."""
+    model = make_model("sac")
+    with pytest.raises(ValueError, match=r"critic\.optimizer"):
+        swap_optimizer(model, "td-amsgrad", only=("actor.optimizer",))
+    assert type(model.actor.optimizer) is torch.optim.Adam and model.policy.optimizer_class is torch.optim.Adam
+    assert swap_optimizer(model, "td-amsgrad", only=("ent_coef_optimizer",)) == ["ent_coef_optimizer"]

@@ -98,6 +98,51 @@ def test_optimize_searches_beta3_and_k_dof(tmp_path: Path) -> None:
     assert "one_minus_beta3" in out and "k_dof" in out, out[-3000:]
 
 
+@pytest.mark.parametrize("algo", ["td3", "ppo"])
+def test_a_trials_params_convert_to_damsgrad(algo: str) -> None:
+    """What ``rl_zoo3 train --trial-id`` trains: ``HYPERPARAMS_CONVERTER[algo](trial.params)`` (in load_trial)."""
+    import optuna
+
+    from sb3_damsgrad import DAmsGrad, tuning
+
+    tuning.install()  # a second time: nothing is wrapped twice
+    trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
+    sampled = hyperparams_opt.HYPERPARAMS_SAMPLER[algo](trial, 1, 1, {"using_her_replay_buffer": False})
+    converted = hyperparams_opt.HYPERPARAMS_CONVERTER[algo](trial.params)
+    assert not {"one_minus_beta3", "k_dof"} & set(converted)
+    kwargs = converted["policy_kwargs"]
+    assert kwargs["optimizer_class"] is DAmsGrad
+    eps = {"eps": 1e-5} if algo == "ppo" else {}
+    assert kwargs["optimizer_kwargs"] == {"beta3": 1 - trial.params["one_minus_beta3"], "k_dof": trial.params["k_dof"], **eps}
+    assert kwargs == sampled["policy_kwargs"]  # the trial re-trains with what it was tuned with
+    converter = hyperparams_opt.HYPERPARAMS_CONVERTER[algo]
+    assert getattr(converter, "damsgrad", False) and not getattr(converter.__wrapped__, "damsgrad", False)  # type: ignore[attr-defined]
+
+
+def test_retraining_a_tuned_trial_keeps_damsgrad(tmp_path: Path) -> None:
+    import optuna
+    from optuna.storages.journal import JournalFileBackend
+    from stable_baselines3 import TD3
+
+    from sb3_damsgrad import DAmsGrad
+
+    storage, conf = str(tmp_path / "study.log"), str(ROOT / "hyperparams" / "td3.yml")
+    common = ["--algo", "td3", "--env", "InvertedPendulumBulletEnv-v0", "-conf", conf, "-n", "200",
+              "--hyperparams", "learning_starts:100", "--gym-packages", "sb3_damsgrad.tuning", "-f", "logs",
+              "--seed", "0", "--storage", storage, "--study-name", "s"]  # fmt: skip
+    zoo(*common, "-optimize", "--n-trials", "2", "--n-jobs", "1", "--sampler", "random", "--pruner", "none",
+        "--n-evaluations", "1", "--eval-episodes", "1", "--no-optim-plots", cwd=tmp_path)  # fmt: skip
+    zoo(*common, "--trial-id", "1", "--eval-freq", "-1", cwd=tmp_path)  # rl_zoo3 ignores --trial-id 0 (tests it for truth)
+    study = optuna.load_study(storage=optuna.storages.JournalStorage(JournalFileBackend(storage)), study_name="s")
+    params = study.trials[1].params
+    (path,) = (tmp_path / "logs" / "td3").glob("InvertedPendulumBulletEnv-v0_*/InvertedPendulumBulletEnv-v0.zip")
+    model = TD3.load(path)
+    for optimizer in (model.actor.optimizer, model.critic.optimizer):
+        assert type(optimizer) is DAmsGrad
+        assert optimizer.param_groups[0]["beta3"] == pytest.approx(1 - params["one_minus_beta3"], rel=0, abs=1e-12)
+        assert optimizer.param_groups[0]["k_dof"] == pytest.approx(params["k_dof"])
+
+
 def test_tuning_module_puts_damsgrad_in_every_sampler() -> None:
     import optuna
 
@@ -116,3 +161,30 @@ def test_tuning_module_puts_damsgrad_in_every_sampler() -> None:
     assert kwargs["optimizer_kwargs"]["beta3"] == pytest.approx(1 - 1e-4) and kwargs["optimizer_kwargs"]["k_dof"] == 2.0
     assert kwargs["optimizer_class"].__name__ == "DAmsGrad"
     assert TdAmsGrad.__mro__[1] is kwargs["optimizer_class"]
+
+
+def test_crossq_variants_keep_sb3s_beta1_and_swap_the_entropy_optimizer() -> None:
+    """CrossQ's policy gives torch Adam beta1 = 0.5 (only when no optimizer_kwargs are given): the
+    variants must get it too, and the entropy coefficient's Adam is swapped as for SAC and TQC."""
+    from sb3_contrib import CrossQ
+
+    env = "HalfCheetahBulletEnv-v0"
+    betas = {}
+    for variant in (TORCH_ADAM, "td-amsgrad"):
+        params = damsgrad_hyperparams("crossq", env, variant)
+        kwargs = eval(params.get("policy_kwargs") or "dict()")  # as rl_zoo3 reads it
+        optimizer = {k: v for k, v in kwargs.items() if k.startswith("optimizer")}
+        model = CrossQ("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[8], **optimizer), device="cpu")
+        betas[variant] = model.actor.optimizer.param_groups[0]["betas"]
+    assert betas["td-amsgrad"] == betas[TORCH_ADAM] == (0.5, 0.999)
+    callbacks = damsgrad_hyperparams("crossq", env, "td-amsgrad")["callback"]
+    assert {"sb3_damsgrad.SwapOptimizerCallback": {"optimizer": "td-amsgrad"}} in callbacks
+
+
+def test_the_torch_adam_baseline_of_a2c_is_adam() -> None:
+    """SB3's A2C trains with RMSprop unless told otherwise; the baseline named torch-adam must not."""
+    from stable_baselines3 import A2C
+
+    hyperparams = damsgrad_hyperparams("a2c", "HalfCheetahBulletEnv-v0", TORCH_ADAM)
+    model = A2C("MlpPolicy", "Pendulum-v1", use_rms_prop=hyperparams["use_rms_prop"], device="cpu")
+    assert type(model.policy.optimizer) is torch.optim.Adam
