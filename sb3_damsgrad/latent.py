@@ -64,9 +64,9 @@ from matplotlib.figure import Figure
 from torch import nn
 from tqdm.auto import tqdm
 
-from sb3_damsgrad.nonstationary import make_network
+from sb3_damsgrad.nonstationary import check_seeds, make_network
 from sb3_damsgrad.rastrigin import markdown_table
-from sb3_damsgrad.rl import improvements, interval_estimates
+from sb3_damsgrad.rl import improvements, interval_estimates, paired_differences
 from sb3_damsgrad.variants import Variant, add_variant_options, display_name, expand_variants, parse_variant, timescale
 
 __all__ = [
@@ -171,7 +171,7 @@ class Config:
     :param kl_weight: ``beta`` of the KL term
     :param latent_weight: ``gamma`` of the bootstrapped latent-dynamics term
     :param log_every: updates per logged window of training loss and replacement rate
-    :param eval_every: updates between evaluations on the held-out trajectories
+    :param eval_every: updates between evaluations on the held-out trajectories, a multiple of ``log_every``
     :param horizon: ``T`` of the T-step errors: states predicted from the first of each window
     """
 
@@ -198,6 +198,9 @@ class Config:
         for name in ("kl_weight", "latent_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+        # train() evaluates only where a logged window ends: any other eval_every would be skipped there
+        if self.eval_every % self.log_every != 0:
+            raise ValueError(f"eval_every={self.eval_every} must be a multiple of log_every={self.log_every}")
 
 
 def cpg_trajectories(count: int, config: DataConfig, rng: np.random.Generator) -> tuple[np.ndarray, list[str]]:
@@ -470,8 +473,18 @@ def summary_table(runs: pd.DataFrame, variants: Sequence[Variant], reps: int = 2
     return pd.DataFrame(rows)
 
 
+#: the columns of probability_of_improvement.csv
+IMPROVEMENT_COLUMNS = (
+    "comparison", "metric", "probability", "ci_low", "ci_high",
+    "error_difference", "difference_ci_low", "difference_ci_high", "lower_on_seeds",
+)  # fmt: skip
+
+
 def improvement_table(runs: pd.DataFrame, proposal: str = PROPOSAL, reps: int = 2000, seed: int = 0) -> pd.DataFrame:
-    """P(``proposal`` has the lower error than each other variant) per error, with 95% CIs (rliable).
+    """P(``proposal`` has the lower error than each other variant) per error, with 95% CIs (rliable),
+    and the paired view: ``proposal``'s error minus the other's on the same seed (which fixes the
+    initialization and the batches of both), mean over seeds with its 95% CI, and on how many seeds
+    ``proposal``'s error is the lower one.
 
     :param runs: see :func:`run_all`
     :param proposal: the variant compared with the others
@@ -482,7 +495,10 @@ def improvement_table(runs: pd.DataFrame, proposal: str = PROPOSAL, reps: int = 
     for column, _ in METRICS:
         # rliable's probability of improvement is P(X > Y): lower errors are better, so negate them
         scores = {name: -group.sort_values("seed")[column].to_numpy()[:, None] for name, group in runs.groupby("variant")}
+        paired = {row[0]: row[1:] for row in paired_differences(scores, proposal, reps, seed)}
         for other, probability, low, high in improvements(scores, proposal, reps, seed):
+            # the scores are negated errors: negate the difference back, which swaps its CI's ends
+            difference, difference_low, difference_high, lower, pairs = paired[other]
             rows.append(
                 {
                     "comparison": f"{display_name(proposal)} better than {display_name(other)}",
@@ -490,9 +506,13 @@ def improvement_table(runs: pd.DataFrame, proposal: str = PROPOSAL, reps: int = 
                     "probability": probability,
                     "ci_low": low,
                     "ci_high": high,
+                    "error_difference": -difference,
+                    "difference_ci_low": -difference_high,
+                    "difference_ci_high": -difference_low,
+                    "lower_on_seeds": f"{lower}/{pairs}",
                 }
             )
-    return pd.DataFrame(rows, columns=["comparison", "metric", "probability", "ci_low", "ci_high"])
+    return pd.DataFrame(rows, columns=[*IMPROVEMENT_COLUMNS])
 
 
 def _variant_rows(variants: Sequence[Variant], seeds: Sequence[int], config: Config) -> pd.DataFrame:
@@ -514,6 +534,18 @@ def _improvement_cells(improvement: pd.DataFrame) -> pd.DataFrame:
         title = dict(METRICS)[str(row.metric)]
         cells.setdefault(str(row.comparison), {})[title] = f"{row.probability:.2f} [{row.ci_low:.2f}, {row.ci_high:.2f}]"
     return pd.DataFrame.from_dict(cells, orient="index").rename_axis("comparison").reset_index()
+
+
+def _difference_cells(improvement: pd.DataFrame) -> pd.DataFrame:
+    cells: dict[str, dict[str, str]] = {}
+    for row in improvement.itertuples(index=False):
+        title = dict(METRICS)[str(row.metric)]
+        other = str(row.comparison).split(" better than ", 1)[1]
+        cell = (
+            f"{row.error_difference:+.3g} [{row.difference_ci_low:+.3g}, {row.difference_ci_high:+.3g}], {row.lower_on_seeds}"
+        )
+        cells.setdefault(f"{display_name(PROPOSAL)} minus {other}", {})[title] = cell
+    return pd.DataFrame.from_dict(cells, orient="index").rename_axis("difference").reset_index()
 
 
 def report(
@@ -563,7 +595,14 @@ def report(
     if not improvement.empty:
         lines += [
             f"## Probability that {display_name(PROPOSAL)} predicts better (lower error) [95% CI]\n",
+            "rliable's probability of improvement: it compares the two sets of runs as independent samples.\n",
             markdown_table(_improvement_cells(improvement)),
+            f"## Paired by seed: {display_name(PROPOSAL)}'s error minus the other's\n",
+            "A seed fixes the initialization, the batches and the encoder's samples of every variant alike, "
+            "so the runs come in pairs. Mean over seeds of the per-seed difference [95% bootstrap CI over "
+            f"seeds], then the seeds on which {display_name(PROPOSAL)}'s error is the lower one. Negative: "
+            f"{display_name(PROPOSAL)} predicts better.\n",
+            markdown_table(_difference_cells(improvement)),
         ]
     lines.append("![prediction errors, training loss and replacement rate](latent.png)\n")
     return "\n".join(lines)
@@ -637,6 +676,7 @@ def run(
     progress: bool = False,
     reps: int = 2000,
     command_line: str = "",
+    report_only: bool = False,
 ) -> str:
     """Train every variant with every seed, then write the tables, the figure and the report.
 
@@ -648,15 +688,21 @@ def run(
     :param progress: show a progress bar over all updates
     :param reps: bootstrap replications of the CIs
     :param command_line: the command, written into the report
+    :param report_only: train nothing; read the runs from ``runs.csv`` and ``curves.csv`` in
+        ``output_dir`` (written by an earlier run with the same variants and seeds)
     :return: the markdown report
     """
     config = Config() if config is None else config
+    check_seeds(seeds)
     parsed = [v if isinstance(v, Variant) else parse_variant(v) for v in variants]
     output = Path(output_dir)
     output.mkdir(parents=True, exist_ok=True)
-    runs, curves = run_all(parsed, seeds, config, jobs=jobs, progress=progress)
-    runs.to_csv(output / "runs.csv", index=False)
-    curves.to_csv(output / "curves.csv", index=False)
+    if report_only:
+        runs, curves = _saved_runs(output, parsed, seeds)
+    else:
+        runs, curves = run_all(parsed, seeds, config, jobs=jobs, progress=progress)
+        runs.to_csv(output / "runs.csv", index=False)
+        curves.to_csv(output / "curves.csv", index=False)
     summary = summary_table(runs, parsed, reps)
     summary.to_csv(output / "summary.csv", index=False)
     improvement = improvement_table(runs, reps=reps)
@@ -665,6 +711,18 @@ def run(
     text = report(parsed, seeds, config, summary, improvement, runs, command_line)
     (output / "latent.md").write_text(text)
     return text
+
+
+def _saved_runs(output: Path, variants: Sequence[Variant], seeds: Sequence[int]) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """``runs.csv`` and ``curves.csv`` of an earlier run, refused unless they hold exactly these runs."""
+    # round_trip: pandas' default parser can miss a float's last bit, and the tables would move
+    runs, curves = (pd.read_csv(output / name, float_precision="round_trip") for name in ("runs.csv", "curves.csv"))
+    wanted = sorted((v.name, int(s)) for v in variants for s in seeds)
+    if sorted(zip(runs["variant"], runs["seed"].astype(int))) != wanted:
+        raise ValueError(
+            f"{output / 'runs.csv'} holds other runs than variants={[v.name for v in variants]} x seeds={list(seeds)}"
+        )
+    return runs, curves
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -694,6 +752,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data-seed", type=int, default=data.seed, help="seed of the data set")
     parser.add_argument("--jobs", type=int, default=1, help="parallel training processes (one torch thread each)")
     parser.add_argument("--bootstrap-reps", type=int, default=2000, help="bootstrap replications of the CIs")
+    parser.add_argument(
+        "--report-only", action="store_true", help="train nothing: write the tables, figure and report from runs.csv"
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -732,17 +793,24 @@ def main(args: argparse.Namespace) -> int:
     :param args: the parsed options (see :func:`add_arguments`)
     :return: the exit status
     """
-    config = config_from_args(args)
+    try:  # a bad option fails here, before any run starts
+        config = config_from_args(args)
+        check_seeds(args.seeds)
+    except ValueError as error:
+        print(f"sb3-damsgrad latent: error: {error}", file=sys.stderr)
+        return 2
     variants = expand_variants(args.variants, args.beta3, bases=(PROPOSAL,))
     for beta3 in args.beta3:
         if beta3 <= config.betas[1]:
             print(f"note: beta3={beta3:g} <= beta2={config.betas[1]:g} makes td-AmsGrad t-Adam")
-    command_line = shlex.join(["sb3-damsgrad", *sys.argv[1:]]) if sys.argv[1:2] == ["latent"] else ""
+    # the report names the command that trained the runs, also when --report-only rewrites it
+    trained_by = [arg for arg in sys.argv[1:] if arg != "--report-only"]
+    command_line = shlex.join(["sb3-damsgrad", *trained_by]) if sys.argv[1:2] == ["latent"] else ""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         text = run(args.output_dir, variants, args.seeds, config, jobs=args.jobs, progress=not args.no_progress,
-                   reps=args.bootstrap_reps, command_line=command_line)  # fmt: skip
+                   reps=args.bootstrap_reps, command_line=command_line, report_only=args.report_only)  # fmt: skip
     finally:
         torch.set_num_threads(threads)
     print(text)

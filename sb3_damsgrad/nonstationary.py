@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +42,7 @@ __all__ = [
     "Config",
     "RandomFunction",
     "add_arguments",
+    "check_seeds",
     "main",
     "make_network",
     "run",
@@ -404,6 +406,16 @@ def plot_curves(curves: pd.DataFrame, variants: Sequence[Variant], config: Confi
     figure.savefig(path, dpi=110)
 
 
+def check_seeds(seeds: Sequence[int]) -> None:
+    """Raise a ``ValueError`` if a seed repeats: its runs would be the same run, counted twice.
+
+    :param seeds: the seeds of an experiment
+    """
+    repeated = sorted({seed for seed in seeds if list(seeds).count(seed) > 1})
+    if repeated:
+        raise ValueError(f"seeds={list(seeds)} repeat {repeated}: each seed is one run per variant")
+
+
 def run(
     output_dir: str | Path,
     variants: Sequence[Variant | str] = tuple(PRESETS),
@@ -423,6 +435,7 @@ def run(
     :return: the per-phase summary (see :func:`summarize`)
     """
     config = Config() if config is None else config
+    check_seeds(seeds)
     parsed = [v if isinstance(v, Variant) else parse_variant(v) for v in variants]
     output = Path(output_dir)
     output.mkdir(parents=True, exist_ok=True)
@@ -470,17 +483,22 @@ def main(args: argparse.Namespace) -> int:
     :param args: the parsed options (see :func:`add_arguments`)
     :return: the exit status
     """
-    config = Config(
-        scales=tuple(args.scales),
-        steps_per_phase=args.steps,
-        lr=args.lr,
-        betas=(args.betas[0], args.betas[1]),
-        batch_size=args.batch_size,
-        input_dim=args.input_dim,
-        hidden=args.hidden,
-        layers=args.layers,
-        log_every=args.log_every,
-    )
+    try:  # a bad option fails here, before any run starts
+        config = Config(
+            scales=tuple(args.scales),
+            steps_per_phase=args.steps,
+            lr=args.lr,
+            betas=(args.betas[0], args.betas[1]),
+            batch_size=args.batch_size,
+            input_dim=args.input_dim,
+            hidden=args.hidden,
+            layers=args.layers,
+            log_every=args.log_every,
+        )
+        check_seeds(args.seeds)
+    except ValueError as error:
+        print(f"sb3-damsgrad nonstationary: error: {error}", file=sys.stderr)
+        return 2
     variants = expand_variants(args.variants, args.beta3)
     for beta3 in args.beta3:
         if beta3 <= config.betas[1]:

@@ -37,10 +37,10 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from sb3_damsgrad.variants import TORCH_ADAM, Variant, expand_variants, variant_argument
+from sb3_damsgrad.variants import TORCH_ADAM, Variant, beta3_argument, expand_variants, variant_argument
 from sb3_damsgrad.zoo import ENVS, damsgrad_hyperparams, zoo_hyperparams
 
-__all__ = ["Run", "RunConfig", "add_arguments", "main", "plan", "report", "run_all"]
+__all__ = ["Run", "RunConfig", "add_arguments", "check_resumable", "main", "plan", "report", "run_all"]
 
 DEFAULT_VARIANTS = ("t-adam", "t-amsgrad", "td-amsgrad", TORCH_ADAM)
 PROPOSAL = "td-amsgrad"
@@ -109,6 +109,51 @@ def write_hyperparams(run: Run, config: RunConfig) -> Path:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(yaml.safe_dump(table, sort_keys=False, width=200))
     return path
+
+
+def recorded_settings(info: dict[str, Any]) -> dict[str, Any]:
+    """The settings a finished run was trained with, read back from the command in its ``run.json``.
+
+    :param info: the content of ``run.json``
+    :return: ``steps``, ``eval_freq``, ``eval_episodes`` and ``overrides``, as in :class:`RunConfig`
+    """
+    tokens = str(info["command"]).split()
+    after = {flag: tokens[tokens.index(flag) + 1] for flag in ("-n", "--eval-freq", "--eval-episodes")}
+    # --hyperparams comes last (see command)
+    overrides = tuple(tokens[tokens.index("--hyperparams") + 1 :]) if "--hyperparams" in tokens else ()
+    return {
+        "steps": int(after["-n"]),
+        "eval_freq": int(after["--eval-freq"]),
+        "eval_episodes": int(after["--eval-episodes"]),
+        "overrides": overrides,
+    }
+
+
+def check_resumable(runs: Sequence[Run], config: RunConfig) -> None:
+    """Refuse an output folder whose finished runs or YAMLs were made with other settings.
+
+    Finished runs are skipped and the YAMLs reused when a benchmark runs again, so other settings
+    would mix into one report under the new ones.
+
+    :param runs: the runs of the grid
+    :param config: the benchmark's configuration
+    :raises ValueError: naming the first setting that differs
+    """
+    wanted: dict[str, Any] = {"steps": config.steps, "eval_freq": config.eval_freq, "eval_episodes": config.eval_episodes}
+    wanted["overrides"] = config.overrides
+    hint = f"give another --output-dir, or delete {config.output_dir}'s runs/ and hyperparams/"
+    for run in runs:
+        if run.done(config):
+            recorded = recorded_settings(json.loads((run.folder(config) / "run.json").read_text()))
+            for key, value in wanted.items():
+                if recorded[key] != value:
+                    raise ValueError(f"{run.folder(config)} was trained with {key}={recorded[key]}, not {value}: {hint}")
+        path = config.output_dir / "hyperparams" / run.variant.folder / f"{run.algo}.yml"
+        entry = (yaml.safe_load(path.read_text()) or {}).get(run.env) if path.exists() else None
+        for callback in (entry or {}).get("callback", []):
+            log_freq = callback.get("sb3_damsgrad.VmaxReplacementCallback", {}).get("log_freq", config.log_freq)
+            if log_freq != config.log_freq:
+                raise ValueError(f"{path} records replacement rates with log_freq={log_freq}, not {config.log_freq}: {hint}")
 
 
 def command(run: Run, config: RunConfig, hyperparams_file: Path) -> list[str]:
@@ -282,8 +327,13 @@ def load_replacement_rates(config: RunConfig, runs: Sequence[Run]) -> pd.DataFra
             for tag in accumulator.Tags()["scalars"]:
                 if tag.startswith("damsgrad/") and tag.endswith("_replacement_rate") and tag.count("/") == 1:
                     optimizer = tag.removeprefix("damsgrad/").removesuffix("_replacement_rate")
-                    for event in accumulator.Scalars(tag):
-                        rows.append((run.algo, run.env, run.variant.name, run.seed, optimizer, event.step, event.value))
+                    # the callback's dump at training end can share the agent's last step: the later
+                    # one holds the final update's rate
+                    scalars = sorted(accumulator.Scalars(tag), key=lambda scalar: scalar.wall_time)
+                    last = {scalar.step: scalar.value for scalar in scalars}
+                    rows += [
+                        (run.algo, run.env, run.variant.name, run.seed, optimizer, step, rate) for step, rate in last.items()
+                    ]
     return pd.DataFrame(rows, columns=["algo", "env", "variant", "seed", "optimizer", "timesteps", "rate"])
 
 
@@ -371,7 +421,8 @@ def score_table(finals: pd.DataFrame, infos: Sequence[dict[str, Any]], reps: int
 def improvements(scores: dict[str, np.ndarray], proposal: str, reps: int, seed: int) -> list[tuple[str, float, float, float]]:
     """P(``proposal``'s score > each other variant's), with 95% bootstrap CIs (rliable).
 
-    :param scores: variant -> scores of its runs, shape ``(runs, 1)``, runs in the same seed order
+    :param scores: variant -> scores of its runs, shape ``(runs, 1)`` (rliable resamples each side
+        on its own, so the order of the runs does not matter here)
     :param proposal: the variant compared with the others
     :param reps: bootstrap replications
     :param seed: seed of the bootstrap
@@ -390,8 +441,41 @@ def improvements(scores: dict[str, np.ndarray], proposal: str, reps: int, seed: 
     return rows
 
 
+def paired_differences(
+    scores: dict[str, np.ndarray], proposal: str, reps: int, seed: int
+) -> list[tuple[str, float, float, float, int, int]]:
+    """``proposal``'s score minus each other variant's on the same seed: mean and 95% bootstrap CI.
+
+    A seed gives every variant the same initial weights and environment seeds, so the runs come in
+    pairs; rliable's probability of improvement resamples the two sides independently and cannot
+    see that. Here the per-seed differences are resampled, each seed with its pair.
+
+    :param scores: variant -> scores of its runs, shape ``(runs, 1)``, runs in the same seed order
+    :param proposal: the variant compared with the others
+    :param reps: bootstrap replications
+    :param seed: seed of the bootstrap
+    :return: ``(other variant, mean difference, ci_low, ci_high, seeds where proposal is higher,
+        seeds)`` per other variant; none without ``proposal``
+    """
+    if proposal not in scores:
+        return []
+    differences = {v: scores[proposal] - s for v, s in scores.items() if v != proposal and len(s) == len(scores[proposal])}
+    if not differences:
+        return []
+    points, intervals = interval_estimates(differences, lambda d: np.array([np.mean(d)]), reps, seed)
+    rows = []
+    for other, difference in differences.items():
+        low, high = np.asarray(intervals[other]).ravel()
+        point = float(np.asarray(points[other]).ravel()[0])
+        rows.append((other, point, float(low), float(high), int((difference > 0).sum()), len(difference)))
+    return rows
+
+
 def improvement_table(finals: pd.DataFrame, proposal: str = PROPOSAL, reps: int = 2000, seed: int = 0) -> pd.DataFrame:
     """P(``proposal`` > each other variant) per (algo, env), with 95% bootstrap CIs (rliable).
+
+    Also the paired view (:func:`paired_differences`): the mean over seeds of ``proposal``'s
+    return minus the other's on the same seed, with its CI, and on how many seeds it is higher.
 
     :param finals: from :func:`final_scores`
     :param proposal: the variant compared against the others
@@ -401,7 +485,9 @@ def improvement_table(finals: pd.DataFrame, proposal: str = PROPOSAL, reps: int 
     rows = []
     for (algo, env), task in finals.groupby(["algo", "env"]):
         scores = {v: g.sort_values("seed")["return"].to_numpy()[:, None] for v, g in task.groupby("variant")}
+        paired = {row[0]: row[1:] for row in paired_differences(scores, proposal, reps, seed)}
         for other, probability, low, high in improvements(scores, proposal, reps, seed):
+            difference, difference_low, difference_high, higher, pairs = paired.get(other, (math.nan,) * 3 + (0, 0))
             rows.append(
                 {
                     "algo": algo,
@@ -410,6 +496,10 @@ def improvement_table(finals: pd.DataFrame, proposal: str = PROPOSAL, reps: int 
                     "probability": probability,
                     "ci_low": low,
                     "ci_high": high,
+                    "paired_difference": difference,
+                    "difference_ci_low": difference_low,
+                    "difference_ci_high": difference_high,
+                    "higher_on_seeds": f"{higher}/{pairs}",
                 }
             )
     return pd.DataFrame(rows)
@@ -518,7 +608,8 @@ def report(
         f"rl_zoo3 overrides: {' '.join(config.overrides) or 'none'}.\n\n"
         "## Final score (last evaluation), mean and IQM with 95% stratified-bootstrap CIs\n\n"
         f"{_markdown(scores)}\n"
-        f"## Probability of improvement of {PROPOSAL} (95% CIs)\n\n{_markdown(improvement)}\n"
+        f"## Probability of improvement of {PROPOSAL}, and its return minus the other's on the same seed "
+        f"(mean over seeds; 95% CIs)\n\n{_markdown(improvement)}\n"
         "![learning curves and replacement rates](curves.png)\n"
     )
     (out / "report.md").write_text(text)
@@ -535,7 +626,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--envs", nargs="+", default=[ENVS[0]], help="environment ids")
     variants_help = "PRESET, PRESET(beta3=V) or torch-adam"
     parser.add_argument("--variants", nargs="+", type=variant_argument, default=list(DEFAULT_VARIANTS), help=variants_help)
-    parser.add_argument("--beta3", nargs="*", type=float, default=[], help="extra td-amsgrad beta3 values to sweep")
+    parser.add_argument("--beta3", nargs="*", type=beta3_argument, default=[], help="extra td-amsgrad beta3 values to sweep")
     parser.add_argument("--seeds", type=int, default=5, help="number of seeds (0, 1, ...)")
     parser.add_argument("--steps", type=int, default=20_000, help="environment steps per run")
     parser.add_argument("--eval-freq", type=int, default=2_000, help="evaluate every this many steps")
@@ -576,16 +667,19 @@ def main(args: argparse.Namespace) -> int:
         overrides=tuple(args.hyperparams),
         log_freq=args.log_freq,
     )
-    try:  # a misspelt algo or env fails here, before any run starts
+    variants = expand_variants(args.variants, args.beta3, bases=(PROPOSAL,))
+    runs = plan(args.algos, args.envs, variants, list(range(args.seeds)))
+    try:  # a misspelt algo or env, or settings that cannot give a report, fail here, before any run starts
+        if args.eval_freq > args.steps:
+            raise ValueError(f"--eval-freq {args.eval_freq} > --steps {args.steps}: the runs would never be evaluated")
         for algo in args.algos:
             for env in args.envs:
                 zoo_hyperparams(algo, env)
+        check_resumable(runs, config)
     except ValueError as error:
         print(f"sb3-damsgrad rl: error: {error}", file=sys.stderr)
         return 2
     config.output_dir.mkdir(parents=True, exist_ok=True)
-    variants = expand_variants(args.variants, args.beta3, bases=(PROPOSAL,))
-    runs = plan(args.algos, args.envs, variants, list(range(args.seeds)))
     backend = _dask_backend(args.scheduler) if args.backend == "dask" else None
     start = time.perf_counter()
     infos = run_all(runs, config, jobs=args.jobs, backend=backend)

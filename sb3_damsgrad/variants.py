@@ -21,6 +21,7 @@ __all__ = [
     "TORCH_ADAM",
     "Variant",
     "add_variant_options",
+    "beta3_argument",
     "display_name",
     "expand_variants",
     "parse_variant",
@@ -113,6 +114,17 @@ def variant_argument(name: str, torch_adam: bool = True) -> str:
     return name
 
 
+def beta3_argument(text: str) -> float:
+    """An argparse ``type`` for a ``beta3`` value: the number, or a usage error if it is not in [0, 1].
+
+    :param text: the value given on the command line
+    """
+    try:
+        return _check_beta3(float(text))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from None
+
+
 def preset_variant_argument(name: str) -> str:
     """:func:`variant_argument` without ``torch-adam``.
 
@@ -141,15 +153,29 @@ def add_variant_options(parser: argparse.ArgumentParser, variants: Sequence[str]
     parser.add_argument(
         "--beta3",
         nargs="*",
-        type=float,
+        type=beta3_argument,
         default=list(beta3),
         metavar="BETA3",
         help=f"extra beta3 values, each added as {swept} (none: give the option alone)",
     )
 
 
+def _check_beta3(beta3: float) -> float:
+    # the optimizer refuses it too, but only once its variant trains, after the variants before it
+    if not 0.0 <= beta3 <= 1.0:
+        raise ValueError(f"beta3={beta3!r} must be in [0, 1]")
+    return beta3
+
+
+def _with_beta3(key: str, beta3: float) -> Variant:
+    # repr is the shortest text that reads back as the same float: :g's 6 digits made 0.9999995 beta3 = 1
+    beta3 = _check_beta3(float(beta3))
+    return Variant(f"{key}(beta3={beta3!r})", key, beta3)
+
+
 def parse_variant(name: str) -> Variant:
-    """A variant from its name: a preset name, optionally followed by ``(beta3=VALUE)``, or ``torch-adam``.
+    """A variant from its name: a preset name, optionally followed by ``(beta3=VALUE)`` with ``VALUE`` in
+    [0, 1], or ``torch-adam``.
 
     :param name: e.g. ``"amsgrad"`` or ``"td-amsgrad(beta3=0.999)"``
     """
@@ -164,8 +190,7 @@ def parse_variant(name: str) -> Variant:
     preset(key)  # unknown presets fail here
     if match.group(2) is None:
         return Variant(key, key)
-    beta3 = float(match.group(2))
-    return Variant(f"{key}(beta3={beta3:g})", key, beta3)
+    return _with_beta3(key, float(match.group(2)))
 
 
 def expand_variants(
@@ -177,10 +202,10 @@ def expand_variants(
     :param extra_beta3: ``beta3`` values to add as ``BASE(beta3=...)``
     :param bases: the presets the extra ``beta3`` values apply to
     """
-    variants: dict[str, Variant] = {}
-    for name in [*names, *(f"{base}(beta3={b:g})" for b in extra_beta3 for base in bases)]:
-        variant = parse_variant(name)
-        variants.setdefault(variant.name, variant)
+    swept = [_with_beta3(base, b) for b in extra_beta3 for base in bases]
+    variants: dict[tuple[str, float | None], Variant] = {}
+    for variant in [*(parse_variant(name) for name in names), *swept]:
+        variants.setdefault((variant.preset, variant.beta3), variant)
     return list(variants.values())
 
 
@@ -196,7 +221,7 @@ def timescale(variant: Variant, betas: tuple[float, float] = (0.9, 0.999)) -> di
         raise ValueError(f"{variant.name} is not a DAmsGrad variant")
     return {
         "variant": display_name(variant.name),
-        "beta3": f"{beta3:g}",
+        "beta3": f"{beta3:.12g}",  # not :g, whose 6 digits would show 0.9999995 as 1
         "1/(1-beta3)": "inf" if beta3 == 1.0 else f"{1.0 / (1.0 - beta3):.6g}",
         "k_dof": f"{k_dof:g}",
     }

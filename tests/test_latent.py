@@ -19,6 +19,7 @@ from sb3_damsgrad.latent import (
     LatentDynamics,
     cpg_trajectories,
     evaluate,
+    improvement_table,
     make_dataset,
     run_all,
     windows,
@@ -47,7 +48,7 @@ TINY = [
 ]  # fmt: skip
 VARIANTS = ["t-adam", "t-amsgrad", "td-amsgrad", "td-amsgrad(beta3=0.995)"]
 TINY_DATA = DataConfig(train_trajectories=4, test_trajectories=2, length=16)
-TINY_CONFIG = Config(data=TINY_DATA, updates=30, hidden=8, layers=1, latent_dim=3, log_every=10, eval_every=15, horizon=4)
+TINY_CONFIG = Config(data=TINY_DATA, updates=30, hidden=8, layers=1, latent_dim=3, log_every=10, eval_every=20, horizon=4)
 
 
 @pytest.fixture(scope="module")
@@ -103,6 +104,35 @@ def test_without_the_proposal_no_comparison(tmp_path: Path) -> None:
     assert "predicts better" not in (tmp_path / "latent.md").read_text()
 
 
+def test_report_only_rewrites_the_report_from_the_saved_runs(tiny_run: Path, tmp_path: Path) -> None:
+    output = tmp_path / "again"
+    output.mkdir()
+    for name in ("runs.csv", "curves.csv"):
+        (output / name).write_bytes((tiny_run / name).read_bytes())
+    assert main([*TINY, "--output-dir", str(output), "--report-only"]) == 0
+    for name in ("summary.csv", "probability_of_improvement.csv"):
+        assert (output / name).read_text() == (tiny_run / name).read_text(), name
+    assert "Paired by seed" in (output / "latent.md").read_text()
+    with pytest.raises(ValueError, match="other runs"):
+        main([*TINY, "--seeds", "0", "--output-dir", str(output), "--report-only"])
+
+
+def test_paired_differences_see_what_the_independent_bootstrap_cannot() -> None:
+    """Seeds vary a lot and td-AmsGrad is lower by 1e-3 on every seed: rliable's P(X > Y) cannot
+    tell (the spread hides it), the per-seed differences can."""
+    rng = np.random.default_rng(0)
+    seed_effect = rng.normal(0.5, 0.1, size=8)
+    rows = []
+    for variant, shift in (("td-amsgrad", -1e-3), ("t-adam", 0.0)):
+        for seed, base in enumerate(seed_effect):
+            rows.append({"variant": variant, "seed": seed, **{column: base + shift for column, _ in METRICS}})
+    table = improvement_table(pd.DataFrame(rows).sample(frac=1.0, random_state=0), reps=500)
+    row = table[table["metric"] == METRICS[0][0]].iloc[0]
+    assert row["error_difference"] == pytest.approx(-1e-3)
+    assert row["difference_ci_low"] == pytest.approx(-1e-3) and row["difference_ci_high"] == pytest.approx(-1e-3)
+    assert row["lower_on_seeds"] == "8/8" and row["ci_low"] < 0.5 < row["ci_high"]
+
+
 def test_cpg_legs_settle_into_the_gait() -> None:
     config = replace(TINY_DATA, length=200, phase_noise=0.0, observation_noise=0.0, frequency_jitter=0.0)
     states, gaits = cpg_trajectories(12, config, np.random.default_rng(0))
@@ -147,17 +177,41 @@ def test_evaluate_windows_and_one_step_horizon() -> None:
         windows(trajectories, 16)
 
 
-def test_loss_trains_the_encoder_through_the_bootstrapped_target() -> None:
+def test_loss_trains_the_encoder_through_the_bootstrapped_target(monkeypatch: pytest.MonkeyPatch) -> None:
     torch.manual_seed(0)
     model = LatentDynamics(18, 3, hidden=8, layers=1)
     x, x_next = torch.randn(2, 5, 18).unbind(0)
-    model.loss(x, x_next, kl_weight=0.0, latent_weight=1.0).backward()
-    with_target = [p.grad.clone() for p in model.encoder.parameters()]  # type: ignore[union-attr]
-    model.zero_grad()
-    # the same batch with the next states' encoding out of the loss: only the decoder's term is left
-    model.loss(x, x_next, kl_weight=0.0, latent_weight=0.0).backward()
-    without = [p.grad for p in model.encoder.parameters()]
-    assert any(not torch.allclose(a, b) for a, b in zip(with_target, without))  # type: ignore[arg-type]
+
+    def encoder_gradients() -> list[torch.Tensor]:
+        model.zero_grad()
+        torch.manual_seed(1)  # the same sample of z each time
+        model.loss(x, x_next, kl_weight=0.0, latent_weight=1.0).backward()
+        return [p.grad.clone() for p in model.encoder.parameters()]  # type: ignore[union-attr]
+
+    through_target = encoder_gradients()
+    # the same loss with the target encode(x_next) detached: the encoder then learns only through z,
+    # which is what the comparison must tell apart (latent_weight=0 would drop the z path as well)
+    encode = model.encode
+    detached = lambda s: tuple(t.detach() for t in encode(s)) if s is x_next else encode(s)  # noqa: E731
+    monkeypatch.setattr(model, "encode", detached)
+    without_target = encoder_gradients()
+    assert any(not torch.allclose(a, b) for a, b in zip(through_target, without_target))
+
+
+def test_eval_every_must_be_a_multiple_of_log_every(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # evaluations happen at the end of a logged window only: eval_every=150 with log_every=100 would evaluate at 300
+    with pytest.raises(ValueError, match="eval_every"):
+        Config(updates=300, log_every=100, eval_every=150)
+    assert Config(updates=300, log_every=50, eval_every=150).eval_every == 150
+    assert main([*TINY, "--eval-every", "30", "--output-dir", str(tmp_path / "out")]) == 2
+    assert "eval_every" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # refused before any run trained
+
+
+def test_repeated_seeds_are_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main([*TINY, "--seeds", "0", "0", "1", "--output-dir", str(tmp_path / "out")]) == 2
+    assert "seeds" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # refused before any run trained
 
 
 def test_parallel_runs_equal_serial_runs() -> None:

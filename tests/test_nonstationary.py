@@ -106,6 +106,39 @@ def test_variant_names() -> None:
     ]
 
 
+def test_variant_beta3_is_kept_exactly() -> None:
+    # 6 significant digits would make 0.9999995 beta3 = 1, t-AmsGrad, and merge it with 0.9999996
+    swept = expand_variants(["t-adam"], [0.9999995], bases=("td-amsgrad",))
+    assert swept == [Variant("t-adam", "t-adam"), Variant("td-amsgrad(beta3=0.9999995)", "td-amsgrad", 0.9999995)]
+    named = expand_variants(["td-amsgrad(beta3=0.9999995)", "td-amsgrad(beta3=0.9999996)"])
+    assert [v.beta3 for v in named] == [0.9999995, 0.9999996]
+    # repeats are the same preset and beta3, however they are spelt
+    assert len(expand_variants(["td-amsgrad(beta3=0.99990)", "td_amsgrad(beta3=9.999e-1)"], [0.9999], ("td-amsgrad",))) == 1
+    for beta3 in (0.999, 0.9992, 0.9995, 0.9999, 0.99999):
+        # the names of the committed results stay as they are, and a name reads back as its variant
+        variant = parse_variant(f"td-amsgrad(beta3={beta3})")
+        assert variant.name == f"td-amsgrad(beta3={beta3:g})" and parse_variant(variant.name) == variant
+
+
+@pytest.mark.parametrize("option", [["--beta3", "1.5"], ["--variants", "amsgrad", "d-amsgrad(beta3=-0.1)"]])
+def test_out_of_range_beta3_is_a_usage_error(option: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(ValueError, match="beta3"):
+        parse_variant("td-amsgrad(beta3=1.5)")
+    with pytest.raises(ValueError, match="beta3"):
+        expand_variants(["amsgrad"], [-0.1])
+    with pytest.raises(SystemExit) as exit_info:
+        main([*TINY, *option, "--output-dir", str(tmp_path / "out")])
+    assert exit_info.value.code == 2 and "beta3" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # refused before any run trained
+
+
+def test_repeated_seeds_are_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    args = [*TINY, "--seeds", "0", "1", "0", "--steps", "10", "--log-every", "10", "--output-dir", str(tmp_path / "out")]
+    assert main(args) == 2
+    assert "seeds" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # refused before any run trained
+
+
 def test_variant_hyperparameters() -> None:
     assert parse_variant("adam").hyperparameters((0.9, 0.99)) == (0.99, math.inf)
     assert parse_variant("td-amsgrad").hyperparameters((0.9, 0.999)) == (0.99999, 1.0)

@@ -55,6 +55,24 @@ def test_rl_runs_reports_and_resumes(tmp_path: Path) -> None:
     assert "-m rl_zoo3.train" in info["command"] and info["wall_time_s"] > 0
 
 
+@pytest.mark.parametrize(
+    ("option", "value", "message"), [("--steps", "300", "steps=200, not 300"), ("--log-freq", "25", "log_freq=50, not 25")]
+)
+def test_rl_refuses_to_resume_with_other_settings(
+    option: str, value: str, message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Finished runs are skipped and YAMLs reused: other settings would mix into one report."""
+    out = tmp_path / "rl"
+    args = [*TINY, "--variants", "td-amsgrad", "--output-dir", str(out)]
+    assert main(["rl", *args]) == 0
+    changed = [*args]
+    changed[changed.index(option) + 1] = value
+    run_json = next(out.glob("runs/**/run.json"))
+    before = run_json.stat().st_mtime_ns
+    assert main(["rl", *changed]) == 2
+    assert message in capsys.readouterr().err and run_json.stat().st_mtime_ns == before
+
+
 def test_rl_on_a_local_dask_cluster(tmp_path: Path) -> None:
     pytest.importorskip("dask.distributed")
     out = tmp_path / "dask"
@@ -91,6 +109,7 @@ def test_bootstrap_cis_are_reproducible_and_leave_numpy_alone() -> None:
         (["--variants", "tdamsgrad"], "tdamsgrad"),
         (["--algos", "sacc"], "algo='sacc'"),
         (["--envs", "InvertedPendulumBulletEnv-v1"], "env='InvertedPendulumBulletEnv-v1'"),
+        (["--eval-freq", "300"], "never be evaluated"),
     ],
 )
 def test_misspelt_options_fail_with_a_message_before_any_run(
