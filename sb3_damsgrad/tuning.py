@@ -30,7 +30,7 @@ import optuna
 from rl_zoo3 import hyperparams_opt
 
 from sb3_damsgrad.optimizer import DAmsGrad
-from sb3_damsgrad.zoo import ON_POLICY_ALGOS
+from sb3_damsgrad.zoo import SB3_ADAM_KWARGS
 
 __all__ = ["install", "sample_optimizer_params"]
 
@@ -53,27 +53,25 @@ def _optimizer_params(one_minus_beta3: float, k_dof: float) -> dict[str, float]:
     return {"beta3": 1.0 - one_minus_beta3, "k_dof": k_dof}
 
 
-def _with_damsgrad(hyperparams: dict[str, Any], optimizer_params: dict[str, float], on_policy: bool) -> dict[str, Any]:
+def _with_damsgrad(hyperparams: dict[str, Any], optimizer_params: dict[str, float], algo: str) -> dict[str, Any]:
     """``hyperparams`` with DAmsGrad in its ``policy_kwargs`` (a dict, as rl_zoo3's samplers and converters give)."""
-    optimizer_kwargs: dict[str, Any] = dict(optimizer_params)
-    if on_policy:
-        optimizer_kwargs["eps"] = 1e-5  # what SB3's ActorCriticPolicy gives torch Adam
+    optimizer_kwargs: dict[str, Any] = {**SB3_ADAM_KWARGS.get(algo, {}), **optimizer_params}
     policy_kwargs = dict(hyperparams.get("policy_kwargs", {}))
     policy_kwargs.update(optimizer_class=DAmsGrad, optimizer_kwargs=optimizer_kwargs)
     return {**hyperparams, "policy_kwargs": policy_kwargs}
 
 
-def _with_optimizer(sampler: _Sampler, on_policy: bool) -> _Sampler:
+def _with_optimizer(sampler: _Sampler, algo: str) -> _Sampler:
     @functools.wraps(sampler)
     def sample(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict[str, Any]) -> dict[str, Any]:
         hyperparams = sampler(trial, n_actions, n_envs, additional_args)
-        return _with_damsgrad(hyperparams, sample_optimizer_params(trial), on_policy)
+        return _with_damsgrad(hyperparams, sample_optimizer_params(trial), algo)
 
     sample.damsgrad = True  # type: ignore[attr-defined]
     return sample
 
 
-def _converting_optimizer(converter: _Converter, on_policy: bool) -> _Converter:
+def _converting_optimizer(converter: _Converter, algo: str) -> _Converter:
     """The converter of a trial's params (``rl_zoo3 train --trial-id``): ``one_minus_beta3``, ``k_dof`` -> DAmsGrad."""
 
     @functools.wraps(converter)
@@ -82,7 +80,7 @@ def _converting_optimizer(converter: _Converter, on_policy: bool) -> _Converter:
             return converter(params)  # a trial tuned without this module: rl_zoo3's optimizer, as it was tuned
         params = dict(params)
         optimizer_params = _optimizer_params(params.pop("one_minus_beta3"), params.pop("k_dof"))
-        return _with_damsgrad(converter(params), optimizer_params, on_policy)
+        return _with_damsgrad(converter(params), optimizer_params, algo)
 
     convert.damsgrad = True  # type: ignore[attr-defined]
     return convert
@@ -95,12 +93,11 @@ def install() -> None:
     for algo, sampler in list(samplers.items()):
         if algo == "ars":
             continue
-        on_policy = algo in ON_POLICY_ALGOS
         if not getattr(sampler, "damsgrad", False):
-            samplers[algo] = _with_optimizer(sampler, on_policy)
+            samplers[algo] = _with_optimizer(sampler, algo)
         converter = converters.get(algo)
         if converter is not None and not getattr(converter, "damsgrad", False):
-            converters[algo] = _converting_optimizer(converter, on_policy)
+            converters[algo] = _converting_optimizer(converter, algo)
 
 
 install()

@@ -44,11 +44,11 @@ VARIANTS = (TORCH_ADAM, *PRESETS)
 ENTROPY_ALGOS = ("sac", "tqc", "crossq")
 #: on-policy algorithms, whose ActorCriticPolicy gives torch Adam eps=1e-5
 ON_POLICY_ALGOS = ("ppo", "a2c", "trpo", "ppo_lstm", "ppo_mask")
-#: what SB3 gives torch Adam beyond torch's defaults, by algorithm: the variants get the same, so
-#: that only the optimizer changes (CrossQ's policy sets beta1 = 0.5 for Adam only)
-SB3_ADAM_KWARGS: dict[str, tuple[str, ...]] = {
-    **{algo: ("eps=1e-5",) for algo in ON_POLICY_ALGOS},
-    "crossq": ("betas=(0.5, 0.999)",),
+#: what SB3 gives torch Adam beyond torch's defaults, by algorithm: the variants (YAMLs and tuning)
+#: get the same, so that only the optimizer changes (CrossQ's policy sets beta1 = 0.5 for Adam only)
+SB3_ADAM_KWARGS: dict[str, dict[str, Any]] = {
+    **{algo: {"eps": 1e-5} for algo in ON_POLICY_ALGOS},
+    "crossq": {"betas": (0.5, 0.999)},
 }
 DEFAULT_VARIANT = "td-amsgrad"
 DEFAULT_LOG_FREQ = 1000
@@ -86,7 +86,7 @@ def policy_kwargs_string(zoo_policy_kwargs: str | None, variant: str, algo: str,
     if not (inner.startswith("dict(") and inner.endswith(")")):
         raise ValueError(f"cannot extend policy_kwargs={zoo_policy_kwargs!r}: expected 'dict(...)'")
     extra = f"optimizer_class=__import__('sb3_damsgrad').{PRESETS[variant].__name__}"
-    optimizer_kwargs = list(SB3_ADAM_KWARGS.get(algo, ()))
+    optimizer_kwargs = [f"{key}={value!r}" for key, value in SB3_ADAM_KWARGS.get(algo, {}).items()]
     if beta3 is not None:
         optimizer_kwargs.append(f"beta3={beta3!r}")
     if optimizer_kwargs:
