@@ -95,6 +95,13 @@ class Run:
         """
         return (self.folder(config) / "run.json").exists()
 
+    def hyperparams_file(self, config: RunConfig) -> Path:
+        """The RL Zoo YAML of this run's variant and algorithm (shared by all its seeds and envs).
+
+        :param config: the benchmark's configuration
+        """
+        return config.output_dir / "hyperparams" / self.variant.folder / f"{self.algo}.yml"
+
 
 def write_hyperparams(run: Run, config: RunConfig) -> Path:
     """The RL Zoo YAML of a run's variant (shared by all seeds), written from rl_zoo3's values.
@@ -102,7 +109,7 @@ def write_hyperparams(run: Run, config: RunConfig) -> Path:
     :param run: the run
     :param config: the benchmark's configuration
     """
-    path = config.output_dir / "hyperparams" / run.variant.folder / f"{run.algo}.yml"
+    path = run.hyperparams_file(config)
     table = yaml.safe_load(path.read_text()) if path.exists() else {}
     if run.env not in table:
         table[run.env] = damsgrad_hyperparams(run.algo, run.env, run.variant.preset, config.log_freq, beta3=run.variant.beta3)
@@ -148,7 +155,7 @@ def check_resumable(runs: Sequence[Run], config: RunConfig) -> None:
             for key, value in wanted.items():
                 if recorded[key] != value:
                     raise ValueError(f"{run.folder(config)} was trained with {key}={recorded[key]}, not {value}: {hint}")
-        path = config.output_dir / "hyperparams" / run.variant.folder / f"{run.algo}.yml"
+        path = run.hyperparams_file(config)
         entry = (yaml.safe_load(path.read_text()) or {}).get(run.env) if path.exists() else None
         for callback in (entry or {}).get("callback", []):
             log_freq = callback.get("sb3_damsgrad.VmaxReplacementCallback", {}).get("log_freq", config.log_freq)
