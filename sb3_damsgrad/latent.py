@@ -64,7 +64,7 @@ from matplotlib.figure import Figure
 from torch import nn
 from tqdm.auto import tqdm
 
-from sb3_damsgrad.nonstationary import check_seeds, make_network
+from sb3_damsgrad.nonstationary import check_seeds, make_network, stream_seeds
 from sb3_damsgrad.rastrigin import markdown_table
 from sb3_damsgrad.rl import improvements, interval_estimates, paired_differences
 from sb3_damsgrad.variants import Variant, add_variant_options, display_name, expand_variants, parse_variant, timescale
@@ -358,7 +358,8 @@ def train(
     """Train one model with one variant and measure its prediction errors on the held-out trajectories.
 
     :param variant: the optimizer variant
-    :param seed: seed of the networks' initialization, the batches and the encoder's samples
+    :param seed: seed of the networks' initialization and the encoder's samples, and of the batches: two
+        streams (``stream_seeds``)
     :param config: the model, data and schedule
     :param on_window: called with the number of updates of each logged window
     :return: the run's row (``variant``, ``seed``, ``updates``, ``wall_s`` and the four errors) and its
@@ -371,12 +372,13 @@ def train(
     started = time.perf_counter()
     rows = []
     # the model and its samples draw from the global generator: seed it without touching the caller's state
+    model_seed, data_seed = stream_seeds(seed)
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
+        torch.manual_seed(model_seed)
         model = LatentDynamics(state_dim, config.latent_dim, config.hidden, config.layers)
         optimizer = variant.make(list(model.parameters()), config.lr, config.betas)
         optimizer.replacement_rate()
-        batches = torch.Generator().manual_seed(seed)
+        batches = torch.Generator().manual_seed(data_seed)
         loss_sum, window = 0.0, 0
         for step in range(1, config.updates + 1):
             index = torch.randint(len(x), (config.batch_size,), generator=batches)

@@ -46,6 +46,7 @@ __all__ = [
     "main",
     "make_network",
     "run",
+    "stream_seeds",
     "summarize",
     "train",
 ]
@@ -154,7 +155,7 @@ def train(
     """Train one network with one variant through every phase.
 
     :param variant: the optimizer variant
-    :param seed: seed of the network's initialization and of the samples
+    :param seed: seed of the network's initialization and of the samples, two streams (``stream_seeds``)
     :param config: the problem and schedule
     :param on_window: called with the number of updates of each logged window
     :return: one row per window: ``variant``, ``seed``, ``step`` (updates at the window's end),
@@ -162,13 +163,14 @@ def train(
         (``loss / scale^2``), ``replacement_rate`` (fraction of elements whose ``v_max`` was replaced)
     """
     target = RandomFunction(config.input_dim, config.n_features, config.target_seed)
+    model_seed, data_seed = stream_seeds(seed)
     # the network draws its initialization from the global generator: seed it without touching the caller's state
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
+        torch.manual_seed(model_seed)
         network = make_network(config.input_dim, config.hidden, config.layers)
     optimizer = variant.make(list(network.parameters()), config.lr, config.betas)
     optimizer.replacement_rate()  # the window starts at the first update
-    samples = torch.Generator().manual_seed(seed)
+    samples = torch.Generator().manual_seed(data_seed)
     rows = []
     step = 0
     for phase, scale in enumerate(config.scales):
@@ -404,6 +406,19 @@ def plot_curves(curves: pd.DataFrame, variants: Sequence[Variant], config: Confi
         "the loss right after a jump runs off the top"
     )
     figure.savefig(path, dpi=110)
+
+
+def stream_seeds(seed: int) -> tuple[int, int]:
+    """The seeds of a run's two random streams, spawned from ``seed``: the model's and the data's.
+
+    Seeding a model's initialization and its batch generator with ``seed`` itself would make both draw
+    the same Mersenne Twister sequence, so that the first batch is a function of the initial weights.
+
+    :param seed: the run's seed
+    :return: ``(model_seed, data_seed)``, for ``torch.manual_seed`` and a ``torch.Generator``
+    """
+    model, data = np.random.SeedSequence(seed).spawn(2)
+    return int(model.generate_state(1, np.uint64)[0]), int(data.generate_state(1, np.uint64)[0])
 
 
 def check_seeds(seeds: Sequence[int]) -> None:

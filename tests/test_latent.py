@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -22,8 +23,10 @@ from sb3_damsgrad.latent import (
     improvement_table,
     make_dataset,
     run_all,
+    train,
     windows,
 )
+from sb3_damsgrad.nonstationary import stream_seeds
 from sb3_damsgrad.variants import parse_variant
 
 UPDATES = 120
@@ -233,3 +236,26 @@ def test_config_validation() -> None:
         DataConfig(length=1)
     with pytest.raises(ValueError, match="dt"):
         DataConfig(dt=0.0)
+
+
+def test_initialization_and_batches_draw_from_different_streams(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls: list[tuple[int, torch.Tensor]] = []
+    loss = LatentDynamics.loss
+
+    def recording_loss(self: LatentDynamics, x: torch.Tensor, *args: Any) -> torch.Tensor:
+        # inside the run the global generator is the one seeded for the initialization
+        calls.append((torch.initial_seed(), x.clone()))
+        return loss(self, x, *args)
+
+    monkeypatch.setattr(LatentDynamics, "loss", recording_loss)
+    train(parse_variant("td-amsgrad"), 3, replace(TINY_CONFIG, updates=10, log_every=10, eval_every=10))
+    train_states = torch.from_numpy(make_dataset(TINY_CONFIG.data)[0])
+    states = train_states[:, :-1].reshape(-1, train_states.shape[-1])
+
+    def first_batch(seed: int) -> torch.Tensor:
+        return states[torch.randint(len(states), (TINY_CONFIG.batch_size,), generator=torch.Generator().manual_seed(seed))]
+
+    model_seed, data_seed = stream_seeds(3)
+    assert calls[0][0] == model_seed != data_seed
+    assert torch.equal(calls[0][1], first_batch(data_seed))
+    assert not torch.equal(calls[0][1], first_batch(model_seed))

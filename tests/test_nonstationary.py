@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 import pytest
+import torch
 
+from sb3_damsgrad import nonstationary
 from sb3_damsgrad.__main__ import main
-from sb3_damsgrad.nonstationary import Config
+from sb3_damsgrad.nonstationary import Config, RandomFunction, make_network, stream_seeds
 from sb3_damsgrad.variants import Variant, expand_variants, parse_variant
 
 STEPS_PER_PHASE = 400
@@ -151,3 +154,36 @@ def test_config_validation() -> None:
         Config(scales=())
     with pytest.raises(ValueError, match="log_every"):
         Config(log_every=0)
+
+
+def test_initialization_and_samples_draw_from_different_streams(monkeypatch: pytest.MonkeyPatch) -> None:
+    config = Config(scales=(1.0,), steps_per_phase=2, log_every=1, hidden=8, layers=1, batch_size=16)
+    model_seeds: list[int] = []
+    batches: list[torch.Tensor] = []
+
+    def recording_network(*args: Any, **kwargs: Any) -> torch.nn.Sequential:
+        model_seeds.append(torch.initial_seed())
+        return make_network(*args, **kwargs)
+
+    def recording_target(self: RandomFunction, x: torch.Tensor) -> torch.Tensor:
+        batches.append(x.clone())
+        return target_forward(self, x)
+
+    target_forward = RandomFunction.forward
+    monkeypatch.setattr(nonstationary, "make_network", recording_network)
+    monkeypatch.setattr(RandomFunction, "forward", recording_target)
+    nonstationary.train(parse_variant("td-amsgrad"), 3, config)
+
+    def first_batch(seed: int) -> torch.Tensor:
+        return torch.randn(config.batch_size, config.input_dim, generator=torch.Generator().manual_seed(seed))
+
+    model_seed, data_seed = stream_seeds(3)
+    assert model_seeds == [model_seed] and model_seed != data_seed
+    assert torch.equal(batches[0], first_batch(data_seed))
+    assert not torch.equal(batches[0], first_batch(model_seed))
+
+
+def test_stream_seeds_are_deterministic_and_distinct() -> None:
+    seeds = [stream_seeds(seed) for seed in range(5)]
+    assert seeds == [stream_seeds(seed) for seed in range(5)]
+    assert len({s for pair in seeds for s in pair}) == 10
