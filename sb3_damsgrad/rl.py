@@ -449,24 +449,29 @@ def improvements(scores: dict[str, np.ndarray], proposal: str, reps: int, seed: 
 
 
 def paired_differences(
-    scores: dict[str, np.ndarray], proposal: str, reps: int, seed: int
+    scores: dict[str, pd.Series], proposal: str, reps: int, seed: int
 ) -> list[tuple[str, float, float, float, int, int]]:
     """``proposal``'s score minus each other variant's on the same seed: mean and 95% bootstrap CI.
 
     A seed gives every variant the same initial weights and environment seeds, so the runs come in
     pairs; rliable's probability of improvement resamples the two sides independently and cannot
-    see that. Here the per-seed differences are resampled, each seed with its pair.
+    see that. Here the per-seed differences are resampled, each seed with its pair. Runs pair by
+    their seed, over the seeds both variants have.
 
-    :param scores: variant -> scores of its runs, shape ``(runs, 1)``, runs in the same seed order
+    :param scores: variant -> the score of each of its runs, indexed by the run's seed
     :param proposal: the variant compared with the others
     :param reps: bootstrap replications
     :param seed: seed of the bootstrap
     :return: ``(other variant, mean difference, ci_low, ci_high, seeds where proposal is higher,
-        seeds)`` per other variant; none without ``proposal``
+        seeds)`` per other variant with a seed in common; none without ``proposal``
     """
     if proposal not in scores:
         return []
-    differences = {v: scores[proposal] - s for v, s in scores.items() if v != proposal and len(s) == len(scores[proposal])}
+    differences = {}
+    for other, other_scores in scores.items():
+        common = scores[proposal].index.intersection(other_scores.index)
+        if other != proposal and len(common):
+            differences[other] = (scores[proposal][common] - other_scores[common]).to_numpy(dtype=float)[:, None]
     if not differences:
         return []
     points, intervals = interval_estimates(differences, lambda d: np.array([np.mean(d)]), reps, seed)
@@ -491,8 +496,9 @@ def improvement_table(finals: pd.DataFrame, proposal: str = PROPOSAL, reps: int 
     """
     rows = []
     for (algo, env), task in finals.groupby(["algo", "env"]):
-        scores = {v: g.sort_values("seed")["return"].to_numpy()[:, None] for v, g in task.groupby("variant")}
-        paired = {row[0]: row[1:] for row in paired_differences(scores, proposal, reps, seed)}
+        by_seed = {v: g.set_index("seed")["return"] for v, g in task.groupby("variant")}
+        scores = {v: returns.sort_index().to_numpy()[:, None] for v, returns in by_seed.items()}
+        paired = {row[0]: row[1:] for row in paired_differences(by_seed, proposal, reps, seed)}
         for other, probability, low, high in improvements(scores, proposal, reps, seed):
             difference, difference_low, difference_high, higher, pairs = paired.get(other, (math.nan,) * 3 + (0, 0))
             rows.append(

@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 
 from sb3_damsgrad.__main__ import main
+from sb3_damsgrad.rl import improvement_table
 from sb3_damsgrad.variants import Variant, expand_variants, parse_variant
 
 TINY = ["--algos", "td3", "--envs", "InvertedPendulumBulletEnv-v0", "--seeds", "1", "--steps", "200",
@@ -122,3 +123,15 @@ def test_misspelt_options_fail_with_a_message_before_any_run(
     assert status == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "rl").exists()
+
+
+def test_paired_differences_pair_runs_by_seed_not_by_position() -> None:
+    """td-AmsGrad returns 1 more than t-Adam on each seed both ran; each misses a seed the other has."""
+    base = {0: 10.0, 1: 200.0, 2: 35.0, 3: 120.0, 4: 60.0}
+    rows = [("td-amsgrad", seed, base[seed] + 1.0) for seed in (0, 1, 2, 3)]
+    rows += [("t-adam", seed, base[seed]) for seed in (0, 1, 2, 4)]
+    finals = pd.DataFrame([{"algo": "sac", "env": "Env-v0", "variant": v, "seed": s, "return": r} for v, s, r in rows])
+    row = improvement_table(finals, reps=200).iloc[0]
+    assert row["paired_difference"] == pytest.approx(1.0)
+    assert row["difference_ci_low"] == pytest.approx(1.0) and row["difference_ci_high"] == pytest.approx(1.0)
+    assert row["higher_on_seeds"] == "3/3"
