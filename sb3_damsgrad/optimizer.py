@@ -19,7 +19,7 @@ and picks the path.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, cast
@@ -129,6 +129,8 @@ class _Bucket:
     small: list[int] | None = None  # the tensors of the flat reduction, and their lengths on the device
     small_lengths: Tensor | None = None
     chunked: list[int] = field(default_factory=list)  # the others: reduced through the scratch buffers
+    # per chunked tensor, the chunks of m and v (None where a chunk would be a copy) and of the scratch
+    chunk_views: list[tuple[Sequence[Tensor] | None, Sequence[Tensor] | None, list[Tensor], list[Tensor]]] | None = None
 
 
 def _is_dense(tensor: Tensor) -> bool:
@@ -213,15 +215,33 @@ def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dty
     size = min(size, _CHUNK) if device.type == "cpu" else size
     if bucket.scratch is None or bucket.scratch.dtype != acc_dtype or bucket.scratch.shape[1] < size:
         bucket.scratch = torch.empty((2, size), dtype=acc_dtype, device=device)
+        bucket.chunk_views = None
     chunk = bucket.scratch.shape[1]
-    for i in chunked:
-        g, m, v = (t.reshape(-1) for t in (grads[i], bucket.exp_avgs[i], bucket.exp_avg_sqs[i]))
+    if bucket.chunk_views is None:
+        # m and v are updated in place, so the views of their chunks stay valid from step to step;
+        # slicing them anew costs more than the arithmetic on small chunks
+        bucket.chunk_views = []
+        for i in chunked:
+            m, v = bucket.exp_avgs[i], bucket.exp_avg_sqs[i]
+            lengths = [min(chunk, bucket.numels[i] - begin) for begin in range(0, bucket.numels[i], chunk)]
+            bucket.chunk_views.append(
+                (
+                    m.view(-1).split(chunk) if m.is_contiguous() else None,
+                    v.view(-1).split(chunk) if v.is_contiguous() else None,
+                    [bucket.scratch[0, :n] for n in lengths],
+                    [bucket.scratch[1, :n] for n in lengths],
+                )
+            )
+    for i, (m_chunks, v_chunks, diffs, ratios) in zip(chunked, bucket.chunk_views):
+        g_chunks = grads[i].reshape(-1).split(chunk)
+        if m_chunks is None:
+            m_chunks = bucket.exp_avgs[i].reshape(-1).split(chunk)
+        if v_chunks is None:
+            v_chunks = bucket.exp_avg_sqs[i].reshape(-1).split(chunk)
         parts = []
-        for begin in range(0, bucket.numels[i], chunk):
-            end = min(begin + chunk, bucket.numels[i])
-            diff, ratio = bucket.scratch[0, : end - begin], bucket.scratch[1, : end - begin]
-            torch.sub(g[begin:end], m[begin:end], out=diff)
-            torch.add(v[begin:end], eps, out=ratio)
+        for g, m, v, diff, ratio in zip(g_chunks, m_chunks, v_chunks, diffs, ratios):
+            torch.sub(g, m, out=diff)
+            torch.add(v, eps, out=ratio)
             torch.div(diff, ratio, out=ratio)
             parts.append(torch.dot(diff, ratio))
         sums[i] = parts[0] if len(parts) == 1 else torch.stack(parts).sum()

@@ -432,6 +432,30 @@ def test_cleared_or_replaced_state_and_a_changed_path_take_effect(path: str, mon
     assert called == [other] and optimizer.implementation() == other
 
 
+def test_replaced_moments_reach_the_t_momentum_reduction(path: str, chunking: str) -> None:
+    """The reduction keeps views of ``m`` and ``v`` between steps: state tensors a user replaces must
+    be the ones it reads next, as after loading the same state into a fresh optimizer."""
+    p = torch.zeros(12, dtype=torch.float64)
+    hyperparameters = dict(lr=0.1, beta3=0.99, k_dof=1.0)
+    optimizer = DAmsGrad([p], **hyperparameters, **PATHS[path])
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        p.grad = torch.randn(12, dtype=torch.float64, generator=generator)
+        optimizer.step()
+    optimizer.state[p]["exp_avg"] = torch.full((12,), 5.0, dtype=torch.float64)
+    optimizer.state[p]["exp_avg_sq"] = torch.full((12,), 0.5, dtype=torch.float64)
+    q = p.detach().clone()
+    reference = DAmsGrad([q], **hyperparameters, **PATHS[path])
+    reference.load_state_dict(copy.deepcopy(optimizer.state_dict()))  # torch's load keeps tensors it need not cast
+    for _ in range(2):
+        grad = torch.randn(12, dtype=torch.float64, generator=generator)
+        p.grad, q.grad = grad.clone(), grad.clone()
+        optimizer.step()
+        reference.step()
+    assert torch.equal(p, q)
+    assert torch.equal(optimizer.state[p]["t_weight"], reference.state[q]["t_weight"])
+
+
 def test_a_refused_param_group_is_not_added() -> None:
     optimizer = DAmsGrad([torch.zeros(2, requires_grad=True)], fused=True)
     with pytest.raises(RuntimeError, match="fused"):
@@ -498,7 +522,7 @@ def test_counts_survive_loading_and_copies_keep_counting(path: str) -> None:
     assert (twin.track_replacements, twin.track_every, twin._steps_taken) == (True, 2, 5)
 
 
-def test_memory_layouts_the_fused_kernel_cannot_walk() -> None:
+def test_memory_layouts_the_fused_kernel_cannot_walk(chunking: str) -> None:
     """torch's fused kernel pairs elements in memory order: a parameter with gaps is refused (and the
     default steps it with foreach), a gradient laid out otherwise than its parameter is copied first."""
     gappy = torch.zeros(6, 8, dtype=torch.float64)[:, ::2]
