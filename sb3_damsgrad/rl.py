@@ -469,7 +469,8 @@ def paired_differences(
         return []
     differences = {}
     for other, other_scores in scores.items():
-        common = scores[proposal].index.intersection(other_scores.index)
+        # in seed order, so that the bootstrap's resampled positions do not depend on the rows' order
+        common = scores[proposal].index.intersection(other_scores.index).sort_values()
         if other != proposal and len(common):
             differences[other] = (scores[proposal][common] - other_scores[common]).to_numpy(dtype=float)[:, None]
     if not differences:
