@@ -496,9 +496,8 @@ def improvement_table(runs: pd.DataFrame, proposal: str = PROPOSAL, reps: int = 
     rows = []
     for column, _ in METRICS:
         # rliable's probability of improvement is P(X > Y): lower errors are better, so negate them
-        by_seed = {name: -group.set_index("seed")[column] for name, group in runs.groupby("variant")}
-        scores = {name: errors.sort_index().to_numpy()[:, None] for name, errors in by_seed.items()}
-        paired = {row[0]: row[1:] for row in paired_differences(by_seed, proposal, reps, seed)}
+        scores = {name: -group.set_index("seed")[column] for name, group in runs.groupby("variant")}
+        paired = {row[0]: row[1:] for row in paired_differences(scores, proposal, reps, seed)}
         for other, probability, low, high in improvements(scores, proposal, reps, seed):
             # the scores are negated errors: negate the difference back, which swaps its CI's ends
             difference, difference_low, difference_high, lower, pairs = paired[other]

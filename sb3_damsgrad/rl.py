@@ -425,11 +425,12 @@ def score_table(finals: pd.DataFrame, infos: Sequence[dict[str, Any]], reps: int
     return pd.DataFrame(rows)
 
 
-def improvements(scores: dict[str, np.ndarray], proposal: str, reps: int, seed: int) -> list[tuple[str, float, float, float]]:
+def improvements(scores: dict[str, pd.Series], proposal: str, reps: int, seed: int) -> list[tuple[str, float, float, float]]:
     """P(``proposal``'s score > each other variant's), with 95% bootstrap CIs (rliable).
 
-    :param scores: variant -> scores of its runs, shape ``(runs, 1)`` (rliable resamples each side
-        on its own, so the order of the runs does not matter here)
+    :param scores: variant -> the score of each of its runs, indexed by the run's seed (rliable
+        resamples each side on its own; the runs go in seed order, so that the CIs do not depend on
+        the order of the rows)
     :param proposal: the variant compared with the others
     :param reps: bootstrap replications
     :param seed: seed of the bootstrap
@@ -439,7 +440,8 @@ def improvements(scores: dict[str, np.ndarray], proposal: str, reps: int, seed: 
 
     if proposal not in scores or len(scores) < 2:
         return []
-    pairs = {f"{proposal},{v}": (scores[proposal], s) for v, s in scores.items() if v != proposal}
+    arrays = {v: s.sort_index().to_numpy(dtype=float)[:, None] for v, s in scores.items()}
+    pairs = {f"{proposal},{v}": (arrays[proposal], a) for v, a in arrays.items() if v != proposal}
     points, intervals = interval_estimates(pairs, metrics.probability_of_improvement, reps, seed)
     rows = []
     for pair, point in points.items():
@@ -497,9 +499,8 @@ def improvement_table(finals: pd.DataFrame, proposal: str = PROPOSAL, reps: int 
     """
     rows = []
     for (algo, env), task in finals.groupby(["algo", "env"]):
-        by_seed = {v: g.set_index("seed")["return"] for v, g in task.groupby("variant")}
-        scores = {v: returns.sort_index().to_numpy()[:, None] for v, returns in by_seed.items()}
-        paired = {row[0]: row[1:] for row in paired_differences(by_seed, proposal, reps, seed)}
+        scores = {v: g.set_index("seed")["return"] for v, g in task.groupby("variant")}
+        paired = {row[0]: row[1:] for row in paired_differences(scores, proposal, reps, seed)}
         for other, probability, low, high in improvements(scores, proposal, reps, seed):
             difference, difference_low, difference_high, higher, pairs = paired.get(other, (math.nan,) * 3 + (0, 0))
             rows.append(

@@ -99,7 +99,8 @@ def test_bootstrap_cis_are_reproducible_and_leave_numpy_alone() -> None:
     for name in scores:
         np.testing.assert_array_equal(first[name], second[name])
     assert any(not np.array_equal(first[name], other[name]) for name in scores)
-    assert improvements(scores, "a", 200, seed=0) == improvements(scores, "a", 200, seed=0)
+    by_seed = {name: pd.Series(values.ravel()) for name, values in scores.items()}
+    assert improvements(by_seed, "a", 200, seed=0) == improvements(by_seed, "a", 200, seed=0)
     # the caller's global RNG state is as it was
     np.testing.assert_array_equal(np.random.get_state()[1], before)
 
