@@ -239,9 +239,15 @@ def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dty
         if v_chunks is None:
             v_chunks = bucket.exp_avg_sqs[i].reshape(-1).split(chunk)
         parts = []
+        # out= would compute in the tensors' own dtype, where float16 rounds the default eps to 0
+        exact_dtype = m_chunks[0].dtype == acc_dtype
         for g, m, v, diff, ratio in zip(g_chunks, m_chunks, v_chunks, diffs, ratios):
-            torch.sub(g, m, out=diff)
-            torch.add(v, eps, out=ratio)
+            if exact_dtype:
+                torch.sub(g, m, out=diff)
+                torch.add(v, eps, out=ratio)
+            else:
+                diff.copy_(g).sub_(m)
+                ratio.copy_(v).add_(eps)
             torch.div(diff, ratio, out=ratio)
             parts.append(torch.dot(diff, ratio))
         sums[i] = parts[0] if len(parts) == 1 else torch.stack(parts).sum()

@@ -403,6 +403,27 @@ def test_half_precision_t_momentum_agrees_on_every_path(path: str) -> None:
     torch.testing.assert_close(optimizer.state[p]["t_weight"].float(), full.state[reference]["t_weight"], rtol=1e-2, atol=0)
 
 
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_reduction_adds_eps_in_float32(path: str, dtype: torch.dtype, chunking: str) -> None:
+    """The default eps = 1e-8 is 0 in float16: the t-momentum's ``(g - m)^2 / (v + eps)`` must take it
+    in float32, or an element with ``g = m = v = 0`` gives 0 / 0 and turns the whole tensor's ``m`` to
+    NaN (it did for tensors reduced through the scratch buffers, above 4096 elements)."""
+    n = 6000
+    p = torch.zeros(n, dtype=dtype)
+    reference = torch.zeros(n, dtype=torch.float32)
+    optimizer = DAmsGrad([p], lr=1e-2, k_dof=1.0, **PATHS[path])
+    full = DAmsGrad([reference], lr=1e-2, k_dof=1.0, foreach=False)
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        grad = torch.randn(n, generator=generator)
+        grad[:10] = 0.0
+        p.grad, reference.grad = grad.to(dtype), grad.to(dtype).float()
+        optimizer.step()
+        full.step()
+    torch.testing.assert_close(optimizer.state[p]["t_weight"].float(), full.state[reference]["t_weight"], rtol=1e-2, atol=0)
+    torch.testing.assert_close(optimizer.state[p]["exp_avg"].float(), full.state[reference]["exp_avg"], rtol=0, atol=1e-2)
+
+
 def test_cleared_or_replaced_state_and_a_changed_path_take_effect(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
     p = torch.zeros(3)
     optimizer = DAmsGrad([p], lr=0.1, **PATHS[path])
