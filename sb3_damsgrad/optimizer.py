@@ -178,8 +178,9 @@ def _denormals_as_zero(device: torch.device) -> Iterator[None]:
 #: on the CPU, tensors with more elements than this are reduced in chunks of this size, whose
 #: temporaries stay in the core's L2 cache; the fused path also steps each of them on its own
 _CHUNK = 1 << 16
-#: the fused path's t-momentum runs torch's kernel with this beta1 (see _fused_damsgrad)
-_KERNEL_BETA1 = 1.0 - 2.0**-16
+#: the fused path's t-momentum runs torch's kernel with this beta1 (see _fused_damsgrad): the float32
+#: number closest below 1, so the kernel's own (1 - beta1) * g is as small as a float32 kernel can take
+_KERNEL_BETA1 = 1.0 - 2.0**-24
 #: tensors up to this size are reduced together, concatenated into one flat buffer: there the cost
 #: of an op call outweighs that of copying them
 _BATCHED = 1 << 12
@@ -423,12 +424,14 @@ def _fused_damsgrad(
         _fused_adam(bucket, grads, everything, lr=lr, beta1=beta1, **kernel)
     else:
         decayed_grads = grads if weight_decay == 0 else list(torch._foreach_add(grads, params, alpha=weight_decay))
-        _, beta_w = _t_momentum_weights(bucket, decayed_grads, beta1=beta1, eps=eps, k_dof=k_dof)
+        one_minus_beta_w, _ = _t_momentum_weights(bucket, decayed_grads, beta1=beta1, eps=eps, k_dof=k_dof)
         alone: list[int] = []
         if device.type == "cpu" and max(bucket.numels) > _CHUNK:
             # A large CPU tensor steps on its own with beta_w as the kernel's beta1, which saves a pass
             # over m. Reading beta_w costs no device sync on the CPU.
-            factors = beta_w.tolist()
+            # in float64: the kernel takes 1 - beta1 from it, and beta_w near 1 in float32 would round
+            # away the digits of 1 - beta_w that weigh an outlier's gradient
+            factors = (1.0 - one_minus_beta_w.double()).tolist()
             for i, n in enumerate(bucket.numels):
                 # beta_w = 1 (w = 0: an infinite distance) would make that correction 0 / 0
                 if n > _CHUNK and factors[i] < 1.0:
@@ -438,11 +441,13 @@ def _fused_damsgrad(
         rest = [i for i in everything if i not in alone] if alone else everything
         if rest:
             # The kernel applies m <- b * m + (1 - b) * g with b = _KERNEL_BETA1. Moving m beforehand
-            # to m' = m + c * (g - m), c = 1 - beta_w / b, makes that beta_w * m + (1 - beta_w) * g.
-            # With b close to 1, c lies in (-2^-16, 1]: m' interpolates, so no precision is lost
-            # to cancellation (with b = beta1, an outlier's c of 1 - 1 / beta1 would extrapolate).
-            rest_beta_w = beta_w[rest] if alone else beta_w
-            pre_weights = (1.0 - rest_beta_w / _KERNEL_BETA1).to(params[0].dtype).unbind()
+            # to m' = m + c * (g - m), c = ((1 - beta_w) - (1 - b)) / b, makes that
+            # beta_w * m + (1 - beta_w) * g. With b close to 1, c lies in (-2^-24, 1]: m' barely
+            # extrapolates, so an outlier's g costs m about 2^-48 |g| to cancellation (with
+            # b = beta1, its c of 1 - 1 / beta1 would cost 0.1 |g| ulp). c is taken from 1 - beta_w,
+            # not as 1 - beta_w / b, which cancels for beta_w near 1.
+            rest_weights = one_minus_beta_w[rest] if alone else one_minus_beta_w
+            pre_weights = ((rest_weights - (1.0 - _KERNEL_BETA1)) / _KERNEL_BETA1).to(params[0].dtype).unbind()
             exp_avgs = [bucket.exp_avgs[i] for i in rest] if alone else bucket.exp_avgs
             rest_grads = [decayed_grads[i] for i in rest] if alone else decayed_grads
             torch._foreach_lerp_(exp_avgs, rest_grads, pre_weights)

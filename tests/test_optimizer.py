@@ -562,14 +562,19 @@ def test_memory_layouts_the_fused_kernel_cannot_walk(chunking: str) -> None:
         torch.testing.assert_close(params[name], params["single_tensor"], rtol=1e-12, atol=1e-14)
 
 
+@pytest.mark.parametrize("outlier", [1e4, 1e8])
 @pytest.mark.parametrize(("dtype", "tolerance"), [(torch.float32, 1e-6), (torch.bfloat16, 0.03)])
-def test_an_outlier_costs_every_path_the_same_precision(path: str, dtype: torch.dtype, tolerance: float) -> None:
-    """After a gradient 10^4 times the usual, t-Adam's momentum barely moves; each path's ``m`` stays as
-    close to a float64 loop as its dtype allows (the fused path's move of ``m`` before the kernel
-    once lost a factor 100 here to cancellation)."""
+def test_an_outlier_costs_every_path_the_same_precision(
+    path: str, dtype: torch.dtype, tolerance: float, outlier: float, chunking: str
+) -> None:
+    """After a gradient 10^4 or 10^8 times the usual, t-Adam's momentum barely moves; each path's ``m``
+    stays as close to a float64 loop as its dtype allows. The fused path's move of ``m`` before the
+    kernel once lost a factor 100 here to cancellation at 10^4, and 10^5 at 10^8 (from computing its
+    weight as 1 - beta_w / b in float32, and b = 1 - 2^-16); chunked, a tensor of more than 4 elements
+    runs its own kernel call with beta_w as the kernel's beta1, in float64."""
     generator = torch.Generator().manual_seed(0)
     grads = [torch.randn(256, generator=generator) * 0.1 + 1.0 for _ in range(60)]
-    grads[40] = grads[40] * 1e4
+    grads[40] = grads[40] * outlier
     momenta = []
     for run_dtype, kwargs in ((torch.float64, PATHS["single_tensor"]), (dtype, PATHS[path])):
         p = torch.zeros(256, dtype=run_dtype)
