@@ -19,11 +19,13 @@ and picks the path.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, cast
 
+import numpy as np
 import torch
 from torch import Tensor
 from torch.optim.optimizer import (
@@ -44,7 +46,8 @@ _ADAM_ONLY_KEYS = ("amsgrad", "maximize", "capturable", "differentiable", "decou
 
 
 def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+    """A real number (numpy's included), not a bool."""
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
 
 
 def validate_hyperparameters(group: dict[str, Any]) -> None:
@@ -77,8 +80,17 @@ def validate_hyperparameters(group: dict[str, Any]) -> None:
     weight_decay = group["weight_decay"]
     if not _is_number(weight_decay) or not 0.0 <= weight_decay < math.inf:
         raise ValueError(f"Invalid weight_decay={weight_decay!r}: it must be finite and >= 0")
+    for flag in ("foreach", "fused"):
+        if group.get(flag) not in (None, True, False):
+            raise ValueError(f"Invalid {flag}={group[flag]!r}: it must be True, False or None")
     if group.get("foreach") and group.get("fused"):
         raise ValueError("foreach=True and fused=True cannot be set together")
+
+
+def _validate_track_every(track_every: Any) -> int:
+    if not isinstance(track_every, (int, np.integer)) or isinstance(track_every, bool) or track_every < 1:
+        raise ValueError(f"Invalid track_every={track_every!r}: it must be an integer >= 1")
+    return int(track_every)
 
 
 @dataclass
@@ -554,11 +566,10 @@ class DAmsGrad(Optimizer):
             fused=fused,
         )
         validate_hyperparameters(defaults)
-        if not isinstance(track_every, int) or track_every < 1:
-            raise ValueError(f"Invalid track_every={track_every!r}: it must be an integer >= 1")
         self.track_replacements = track_replacements
         self.track_every = track_every
         self._steps_taken = 0
+        self._validated: dict[int, tuple[Any, ...]] = {}
         self._cache: dict[int, tuple[tuple[int, ...], list[_Bucket]]] = {}
         self._counters: dict[Tensor, Tensor] = {}
         self._counted: dict[Tensor, int] = {}
@@ -586,6 +597,37 @@ class DAmsGrad(Optimizer):
         if getattr(self, "_cache", None) is not None:
             self._drop_cache()
 
+    @property
+    def track_every(self) -> int:
+        """Replacements are counted on every this many steps (see :class:`DAmsGrad`)."""
+        return self._track_every
+
+    @track_every.setter
+    def track_every(self, value: int) -> None:
+        self._track_every = _validate_track_every(value)
+
+    def _check_group(self, index: int, group: dict[str, Any]) -> None:
+        """Validate a param group's hyperparameters again if they changed since its last step (an LR
+        schedule or a user may edit ``param_groups``); a tensor ``lr`` is checked when it is replaced."""
+        lr = group["lr"]
+        key = (
+            id(lr) if isinstance(lr, Tensor) else lr,
+            group["betas"],
+            group["beta3"],
+            group["eps"],
+            group["weight_decay"],
+            group["k_dof"],
+            group["foreach"],
+            group["fused"],
+        )
+        if self._validated.get(index) == key:
+            return
+        try:
+            validate_hyperparameters(group)
+        except ValueError as error:
+            raise ValueError(f"param group {index}: {error}") from None
+        self._validated[index] = key
+
     @staticmethod
     def _check_fused(p: Tensor) -> None:
         devices = _get_fused_kernels_supported_devices()
@@ -610,7 +652,10 @@ class DAmsGrad(Optimizer):
         # torch's load_state_dict comes through here too, on a live optimizer whose counts must survive
         super().__setstate__(state)
         self.__dict__.setdefault("track_replacements", False)
-        self.__dict__.setdefault("track_every", 1)
+        if "track_every" in self.__dict__:  # from __getstate__: the property checks it
+            self.track_every = self.__dict__.pop("track_every")
+        self.__dict__.setdefault("_track_every", 1)
+        self.__dict__.setdefault("_validated", {})
         self.__dict__.setdefault("_steps_taken", 0)
         self.__dict__.setdefault("_counters", {})
         self.__dict__.setdefault("_counted", {})
@@ -642,14 +687,24 @@ class DAmsGrad(Optimizer):
         return self._path(group, group["params"])
 
     # ------------------------------------------------------------------ state
+    @staticmethod
+    def _cache_key(group: dict[str, Any], params: list[Tensor]) -> tuple[Any, ...]:
+        return (group["foreach"], group["fused"], *(id(p) for p in params))
+
+    def _cached_buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[_Bucket] | None:
+        """The group's buckets of the previous step, if they still serve these parameters and state."""
+        cached = self._cache.get(index)
+        if cached is not None and cached[0] == self._cache_key(group, params):
+            if all(self._holds_state_of(bucket) for bucket in cached[1]):
+                return cached[1]
+        return None
+
     def _buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[_Bucket]:
-        """The group's parameters with a gradient, by device and dtype, with their state (cached)."""
-        key = (group["foreach"], group["fused"], *(id(p) for p in params))
+        """The group's parameters with a gradient, by device and dtype, with their state (built anew)."""
         cached = self._cache.get(index)
         if cached is not None:
-            if cached[0] == key and all(self._holds_state_of(bucket) for bucket in cached[1]):
-                return cached[1]
             self._flush_counted(cached[1])
+        key = self._cache_key(group, params)
         by_kind: dict[tuple[torch.device, torch.dtype], list[int]] = {}
         for i, p in enumerate(params):
             by_kind.setdefault((p.device, p.dtype), []).append(i)
@@ -790,7 +845,7 @@ class DAmsGrad(Optimizer):
             with torch.enable_grad():
                 loss = closure()
 
-        stepped: list[tuple[int, dict[str, Any], list[Tensor], list[Tensor]]] = []
+        stepped: list[tuple[int, dict[str, Any], list[Tensor], list[Tensor], list[_Bucket] | None]] = []
         for index, group in enumerate(self.param_groups):
             params = [p for p in group["params"] if p.grad is not None]
             if not params:
@@ -801,12 +856,18 @@ class DAmsGrad(Optimizer):
                     raise RuntimeError("DAmsGrad does not support sparse gradients")
                 if p.is_complex():
                     raise RuntimeError("DAmsGrad does not support complex parameters")
-            stepped.append((index, group, params, grads))
+            self._check_group(index, group)
+            buckets = self._cached_buckets(index, group, params)
+            if buckets is None and self._path(group, params) == "fused":
+                for p in params:
+                    self._check_fused(p)
+            stepped.append((index, group, params, grads, buckets))
 
         track = self.track_replacements and self._steps_taken % self.track_every == 0
         self._steps_taken += 1
-        for index, group, params, grads in stepped:
-            buckets = self._buckets(index, group, params)
+        for index, group, params, grads, buckets in stepped:
+            if buckets is None:
+                buckets = self._buckets(index, group, params)
             beta1, beta2 = group["betas"]
             hyperparameters = dict(
                 beta1=beta1,

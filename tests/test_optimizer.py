@@ -5,6 +5,8 @@ from __future__ import annotations
 import copy
 import io
 import math
+import pickle
+import re
 
 import numpy as np
 import pytest
@@ -585,3 +587,65 @@ def test_an_outlier_costs_every_path_the_same_precision(
         momenta.append(optimizer.state[p]["exp_avg"].double())
     exact, measured = momenta
     assert ((measured - exact).abs() / exact.abs()).max() < tolerance
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "name"),
+    [
+        ("lr", -1.0, "lr"),
+        ("lr", math.nan, "lr"),
+        ("lr", "0.1", "lr"),
+        ("eps", -1.0, "eps"),
+        ("betas", (1.0, 0.999), "betas"),
+        ("betas", (0.9, 1.5), "betas"),
+        ("beta3", 2.0, "beta3"),
+        ("k_dof", 0.0, "k_dof"),
+        ("weight_decay", -1.0, "weight_decay"),
+        ("foreach", "no", "foreach"),
+        ("fused", True, "foreach=True and fused=True"),
+    ],
+)
+def test_hyperparameters_edited_between_steps_are_checked_before_anything_changes(
+    path: str, key: str, value: object, name: str
+) -> None:
+    """An LR schedule or a user may edit ``param_groups``; a bad value raises at the next step,
+    naming the group and the argument, before any parameter, state or step count changes."""
+    first, second = torch.ones(3), torch.ones(2)
+    optimizer = DAmsGrad([dict(params=[first]), dict(params=[second])], lr=0.1, **PATHS[path])
+    for p in (first, second):
+        p.grad = torch.ones_like(p)
+    optimizer.step()
+    before = copy.deepcopy((first, second, optimizer.state_dict()["state"], optimizer._steps_taken))
+    optimizer.param_groups[1]["foreach"] = True  # so that fused=True clashes on every path
+    optimizer.param_groups[1]["fused"] = False
+    optimizer.param_groups[1][key] = value
+    with pytest.raises(ValueError, match=rf"param group 1: .*{re.escape(name)}"):
+        optimizer.step()
+    after = (first, second, optimizer.state_dict()["state"], optimizer._steps_taken)
+    torch.testing.assert_close(after, before, rtol=0, atol=0)
+    optimizer.param_groups[1].update(foreach=PATHS[path]["foreach"], fused=PATHS[path]["fused"])
+    optimizer.param_groups[1][key] = optimizer.defaults[key]
+    optimizer.param_groups[0]["lr"] = np.float32(0.5)  # a valid edit takes effect
+    optimizer.step()
+    assert first[0].item() == pytest.approx(1.0 - 0.1 - 0.5, rel=1e-5)
+
+
+def test_a_group_refused_by_the_fused_kernel_leaves_the_others_unstepped() -> None:
+    plain, gappy = torch.zeros(3), torch.zeros(6, 8)[:, ::2]
+    optimizer = DAmsGrad([dict(params=[plain]), dict(params=[gappy])], lr=0.1)
+    optimizer.param_groups[1]["fused"] = True
+    plain.grad, gappy.grad = torch.ones(3), torch.ones(6, 4)
+    with pytest.raises(RuntimeError, match="gaps"):
+        optimizer.step()
+    assert torch.equal(plain, torch.zeros(3)) and not optimizer.state and optimizer._steps_taken == 0
+
+
+@pytest.mark.parametrize("value", [0, 2.5, True, "2"])
+def test_track_every_is_checked_when_set(value: object) -> None:
+    optimizer = DAmsGrad([torch.zeros(2)])
+    with pytest.raises(ValueError, match="track_every"):
+        optimizer.track_every = value  # type: ignore[assignment]
+    with pytest.raises(ValueError, match="track_every"):
+        DAmsGrad([torch.zeros(2)], track_every=value)  # type: ignore[arg-type]
+    optimizer.track_every = np.int64(3)  # type: ignore[assignment]
+    assert optimizer.track_every == 3 and pickle.loads(pickle.dumps(optimizer)).track_every == 3
