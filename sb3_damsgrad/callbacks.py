@@ -49,8 +49,8 @@ class VmaxReplacementCallback(BaseCallback):
         super().__init__(verbose)
         if log_freq < 1:
             raise ValueError(f"log_freq={log_freq} must be >= 1")
-        if track_every < 1:
-            raise ValueError(f"track_every={track_every} must be >= 1")
+        if not isinstance(track_every, int) or isinstance(track_every, bool) or track_every < 1:
+            raise ValueError(f"track_every={track_every!r} must be an integer >= 1")
         self.log_freq = log_freq
         self.track_every = track_every
         self.per_layer = per_layer

@@ -289,7 +289,9 @@ def _t_momentum_weights(
         sq_dists = _squared_distances(bucket, grads, eps, acc_dtype)
     numels = bucket.numel_tensor
     if numels is None or numels.dtype != acc_dtype:
-        numels = bucket.numel_tensor = torch.tensor(bucket.numels, dtype=acc_dtype, device=bucket.params[0].device)
+        # an empty tensor's weight (0 / 0) counts as a 1-element tensor's: it moves nothing, and stays finite
+        counts = [max(n, 1) for n in bucket.numels]
+        numels = bucket.numel_tensor = torch.tensor(counts, dtype=acc_dtype, device=bucket.params[0].device)
     weights = numels * (k_dof + 1.0) / (sq_dists + numels * k_dof)
     old_totals = bucket.t_weight_stack.to(acc_dtype)
     totals = old_totals + weights
@@ -338,7 +340,7 @@ def _single_tensor_damsgrad(
             exp_avg.lerp_(grad, 1 - beta1)
         else:
             t_weight = bucket.t_weights[i]
-            d = grad.numel()
+            d = max(grad.numel(), 1)  # as on the other paths: an empty tensor's weight stays finite
             diff = grad.to(acc_dtype) - exp_avg
             sq_dist = diff.square_().div_(exp_avg_sq.to(acc_dtype) + eps).sum()
             w = (k_dof + 1.0) * d / (k_dof * d + sq_dist)
@@ -788,8 +790,8 @@ class DAmsGrad(Optimizer):
         """
         own = [{key: group[key] for key in ("beta3", "k_dof", "foreach", "fused")} for group in self.param_groups]
         saved_groups = state_dict["param_groups"]
-        for index, (saved, kept) in enumerate(zip(saved_groups, own)):
-            self._check_loadable(index, saved, kept, state_dict["state"])
+        for index, (saved, kept, group) in enumerate(zip(saved_groups, own, self.param_groups)):
+            self._check_loadable(index, saved, kept, state_dict["state"], group["params"])
         self._drop_cache()
         super().load_state_dict(state_dict)
         for group, saved, kept in zip(self.param_groups, saved_groups, own):
@@ -811,7 +813,9 @@ class DAmsGrad(Optimizer):
                     state["t_weight"] = torch.tensor(beta1 / (1 - beta1), dtype=p.dtype, device=p.device)
 
     @staticmethod
-    def _check_loadable(index: int, saved: dict[str, Any], kept: dict[str, Any], states: dict[Any, Any]) -> None:
+    def _check_loadable(
+        index: int, saved: dict[str, Any], kept: dict[str, Any], states: dict[Any, Any], params: list[Tensor]
+    ) -> None:
         """Raise before anything is loaded if a saved param group or its state cannot resume here."""
         missing = [key for key in _GROUP_KEYS if key not in saved and key not in kept]
         if missing:
@@ -824,11 +828,18 @@ class DAmsGrad(Optimizer):
                 "weight_decay is Adam's L2 penalty, so resuming would change the training"
             )
         validate_hyperparameters({**kept, **{key: saved[key] for key in _GROUP_KEYS if key in saved}})
-        for key in saved["params"]:
+        for key, param in zip(saved["params"], params):
             state = states.get(key)
             lacking = {"exp_avg", "exp_avg_sq", "step"} - state.keys() if state else set()
             if lacking:
                 raise RuntimeError(f"state_dict lacks {sorted(lacking)} for parameter {key} of param group {index}")
+            for name in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq"):
+                moment = state.get(name) if state else None
+                if isinstance(moment, Tensor) and moment.shape != param.shape:
+                    raise RuntimeError(
+                        f"state_dict's {name} for parameter {key} of param group {index} has shape "
+                        f"{tuple(moment.shape)}, the parameter {tuple(param.shape)}: it is another model's state"
+                    )
 
     # ------------------------------------------------------------------ the step
     @torch.no_grad()
@@ -958,6 +969,8 @@ class DAmsGrad(Optimizer):
         replaced = [0] * len(self.param_groups)
         total = [0] * len(self.param_groups)
         for c in self.replacement_counts(reset=reset):
+            if c.group_index < 0:  # a parameter no longer in any group
+                continue
             replaced[c.group_index] += c.replaced
             total[c.group_index] += c.total
         return [r / t if t else math.nan for r, t in zip(replaced, total)]

@@ -22,21 +22,52 @@ __all__ = ["PRESETS", "AmsGrad", "PlainAdam", "TAdam", "TAmsGrad", "TdAmsGrad", 
 SAME_AS_BETA2 = "beta2"
 
 
+#: DAmsGrad's positional arguments after ``params``, in order
+_POSITIONAL = ("lr", "betas", "beta3", "eps", "weight_decay", "k_dof")
+
+
 def _make_preset(name: str, summary: str, *, beta3: float | str, k_dof: float) -> type[DAmsGrad]:
-    def __init__(self: DAmsGrad, params: ParamsT, lr: float = 1e-3, **kwargs: Any) -> None:
+    follows_beta2 = beta3 == SAME_AS_BETA2
+
+    def __init__(self: DAmsGrad, params: ParamsT, *args: Any, **kwargs: Any) -> None:
+        if len(args) > len(_POSITIONAL):
+            raise TypeError(f"{name}() takes at most {len(_POSITIONAL) + 1} positional arguments ({len(args) + 1} given)")
+        for key, value in zip(_POSITIONAL, args):
+            if key in kwargs:
+                raise TypeError(f"{name}() got multiple values for argument {key!r}")
+            kwargs[key] = value
         kwargs.setdefault("k_dof", k_dof)
         if "beta3" not in kwargs:
-            kwargs["beta3"] = kwargs.get("betas", (0.9, 0.999))[1] if beta3 == SAME_AS_BETA2 else beta3
-        DAmsGrad.__init__(self, params, lr=lr, **kwargs)
+            kwargs["beta3"] = kwargs.get("betas", (0.9, 0.999))[1] if follows_beta2 else beta3
+        DAmsGrad.__init__(self, params, **kwargs)
 
-    shown_beta3 = "beta2" if beta3 == SAME_AS_BETA2 else beta3
+    def add_param_group(self: DAmsGrad, param_group: dict[str, Any]) -> None:
+        # a group with its own betas is Adam at its own beta2
+        betas = param_group.get("betas")
+        if "beta3" not in param_group and isinstance(betas, (tuple, list)) and len(betas) == 2:
+            param_group["beta3"] = betas[1]
+        DAmsGrad.add_param_group(self, param_group)
+
+    def load_state_dict(self: DAmsGrad, state_dict: dict[str, Any]) -> None:
+        DAmsGrad.load_state_dict(self, state_dict)
+        # a group loaded without beta3 (torch Adam's) is Adam at the beta2 it loaded
+        for group, saved in zip(self.param_groups, state_dict["param_groups"]):
+            if "beta3" not in saved:
+                group["beta3"] = group["betas"][1]
+
+    shown_beta3 = "beta2" if follows_beta2 else beta3
     doc = (
         f"{summary}\n\n:class:`DAmsGrad` with the defaults ``beta3={shown_beta3}``, ``k_dof={k_dof}``; "
-        "every argument of :class:`DAmsGrad` can still be given.\n\n"
-        ":param params: iterable of parameters or param groups\n:param lr: learning rate\n"
+        "every argument of :class:`DAmsGrad` can still be given, in the same order."
+        + (" A param group with its own ``betas`` gets its own ``beta3 = beta2``." if follows_beta2 else "")
+        + "\n\n:param params: iterable of parameters or param groups\n"
+        ":param args: :class:`DAmsGrad`'s positional arguments after ``params`` (``lr``, ``betas``, ...)\n"
         ":param kwargs: any other keyword argument of :class:`DAmsGrad`\n"
     )
-    cls = type(name, (DAmsGrad,), {"__init__": __init__, "__doc__": doc, "__module__": __name__})
+    namespace: dict[str, Any] = {"__init__": __init__, "__doc__": doc, "__module__": __name__}
+    if follows_beta2:
+        namespace.update(add_param_group=add_param_group, load_state_dict=load_state_dict)
+    cls = type(name, (DAmsGrad,), namespace)
     cls.__qualname__ = name
     return cls
 

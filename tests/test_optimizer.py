@@ -649,3 +649,54 @@ def test_track_every_is_checked_when_set(value: object) -> None:
         DAmsGrad([torch.zeros(2)], track_every=value)  # type: ignore[arg-type]
     optimizer.track_every = np.int64(3)  # type: ignore[assignment]
     assert optimizer.track_every == 3 and pickle.loads(pickle.dumps(optimizer)).track_every == 3
+
+
+def test_a_state_dict_of_other_shapes_is_refused_before_anything_is_loaded() -> None:
+    """Another model's state would make the kernel read past a parameter's moments."""
+    p = torch.zeros(4)
+    source = DAmsGrad([p])
+    p.grad = torch.ones(4)
+    source.step()
+    r = torch.zeros(5)
+    target = DAmsGrad([r], lr=0.5)
+    with pytest.raises(RuntimeError, match=r"exp_avg for parameter 0 of param group 0 has shape \(4,\), the parameter \(5,\)"):
+        target.load_state_dict(source.state_dict())
+    assert not target.state and target.param_groups[0]["lr"] == 0.5
+
+
+@pytest.mark.parametrize("cls", [PlainAdam, TAdam])
+def test_adam_presets_follow_each_groups_beta2(cls: type[DAmsGrad]) -> None:
+    """beta3 = beta2 per param group: in the constructor, in add_param_group and on loading a torch
+    Adam state dict (it was fixed once from the constructor's betas, so a group's own beta2 was not Adam)."""
+    a, b, c = torch.zeros(2), torch.zeros(2), torch.zeros(2)
+    optimizer = cls([dict(params=[a], betas=(0.9, 0.9)), dict(params=[b])], lr=0.1)
+    optimizer.add_param_group(dict(params=[c], betas=(0.5, 0.5)))
+    optimizer.add_param_group(dict(params=[torch.zeros(1)], betas=(0.5, 0.5), beta3=1.0))
+    assert [group["beta3"] for group in optimizer.param_groups] == [0.9, 0.999, 0.5, 1.0]
+    adam = torch.optim.Adam([torch.zeros(2)], betas=(0.9, 0.99))
+    loaded = cls([torch.zeros(2)])
+    loaded.load_state_dict(adam.state_dict())
+    assert loaded.param_groups[0]["beta3"] == 0.99
+    positional = cls([torch.zeros(2)], 0.01, (0.8, 0.95))
+    assert positional.param_groups[0]["lr"] == 0.01 and positional.param_groups[0]["beta3"] == 0.95
+    with pytest.raises(TypeError, match="multiple values for argument 'lr'"):
+        cls([torch.zeros(2)], 0.01, lr=0.1)
+
+
+def test_group_rates_leave_out_parameters_no_longer_in_a_group() -> None:
+    p, q = torch.zeros(3), torch.zeros(3)
+    optimizer = DAmsGrad([dict(params=[p], beta3=0.5), dict(params=[q], beta3=1.0)], track_replacements=True)
+    for scale in (1.0, 0.1):
+        p.grad, q.grad = torch.full((3,), scale), torch.full((3,), scale)
+        optimizer.step()
+    del optimizer.param_groups[1]
+    assert optimizer.group_replacement_rates() == [1.0]
+
+
+def test_an_empty_parameter_keeps_a_finite_t_weight(path: str, chunking: str) -> None:
+    empty, full = torch.zeros(0), torch.zeros(6)
+    optimizer = DAmsGrad([empty, full], k_dof=1.0, **PATHS[path])
+    for _ in range(3):
+        empty.grad, full.grad = torch.zeros(0), torch.randn(6)
+        optimizer.step()
+    assert math.isfinite(optimizer.state[empty]["t_weight"].item())
