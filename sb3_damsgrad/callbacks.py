@@ -186,6 +186,7 @@ class SwapOptimizerCallback(BaseCallback):
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
+        preset(optimizer)  # a misspelt name fails here, not when training starts
         self.optimizer = optimizer
         self.only = tuple(only)
         self.optimizer_kwargs = dict(optimizer_kwargs or {})
@@ -193,7 +194,14 @@ class SwapOptimizerCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         cls = preset(self.optimizer)
-        todo = tuple(name for name, opt in agent_optimizers(self.model).items() if name in self.only and type(opt) is not cls)
+        optimizers = agent_optimizers(self.model)
+        # the entropy optimizer may be absent (a fixed ent_coef, an on-policy agent); other names are typos
+        unknown = sorted(name for name in self.only if name not in optimizers and name != ENTROPY_OPTIMIZER)
+        if unknown:
+            raise ValueError(
+                f"only={unknown} names no optimizer of this {type(self.model).__name__}; it has {sorted(optimizers)}"
+            )
+        todo = tuple(name for name, opt in optimizers.items() if name in self.only and type(opt) is not cls)
         self.swapped = swap_optimizer(self.model, cls, only=todo, **self.optimizer_kwargs) if todo else []
         if self.verbose >= 1:
             print(f"SwapOptimizerCallback: {self.swapped or 'nothing to swap'} -> {cls.__name__}")

@@ -65,6 +65,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from sb3_damsgrad.nonstationary import check_seeds, make_network, stream_seeds
+from sb3_damsgrad.optimizer import validate_learning
 from sb3_damsgrad.rastrigin import markdown_table
 from sb3_damsgrad.rl import improvements, interval_estimates, paired_differences
 from sb3_damsgrad.variants import Variant, add_variant_options, display_name, expand_variants, parse_variant, timescale
@@ -198,6 +199,7 @@ class Config:
         for name in ("kl_weight", "latent_weight"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+        validate_learning(self.lr, self.betas)
         # train() evaluates only where a logged window ends: any other eval_every would be skipped there
         if self.eval_every % self.log_every != 0:
             raise ValueError(f"eval_every={self.eval_every} must be a multiple of log_every={self.log_every}")

@@ -34,6 +34,7 @@ from matplotlib.transforms import blended_transform_factory
 from torch import nn
 from tqdm.auto import tqdm
 
+from sb3_damsgrad.optimizer import validate_learning
 from sb3_damsgrad.presets import PRESETS
 from sb3_damsgrad.rastrigin import markdown_table
 from sb3_damsgrad.variants import Variant, add_variant_options, display_name, expand_variants, parse_variant, timescale
@@ -94,6 +95,7 @@ class Config:
         for name in ("steps_per_phase", "batch_size", "input_dim", "hidden", "layers", "n_features", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        validate_learning(self.lr, self.betas)
 
     @property
     def total_steps(self) -> int:

@@ -37,7 +37,7 @@ from torch.optim.optimizer import (
     _get_value,
 )
 
-__all__ = ["IMPLEMENTATIONS", "DAmsGrad", "ReplacementCount", "validate_hyperparameters"]
+__all__ = ["IMPLEMENTATIONS", "DAmsGrad", "ReplacementCount", "validate_hyperparameters", "validate_learning"]
 
 #: the hyperparameters each param group carries, beside ``params``
 _GROUP_KEYS = ("lr", "betas", "beta3", "eps", "weight_decay", "k_dof")
@@ -85,6 +85,16 @@ def validate_hyperparameters(group: dict[str, Any]) -> None:
             raise ValueError(f"Invalid {flag}={group[flag]!r}: it must be True, False or None")
     if group.get("foreach") and group.get("fused"):
         raise ValueError("foreach=True and fused=True cannot be set together")
+
+
+def validate_learning(lr: float, betas: tuple[float, float]) -> None:
+    """Raise a ``ValueError`` naming ``lr`` or ``betas`` if DAmsGrad would refuse them (an experiment's
+    settings, checked before its first run).
+
+    :param lr: learning rate
+    :param betas: ``(beta1, beta2)``
+    """
+    validate_hyperparameters(dict(lr=lr, betas=betas, beta3=1.0, eps=0.0, weight_decay=0.0, k_dof=math.inf))
 
 
 def _validate_track_every(track_every: Any) -> int:

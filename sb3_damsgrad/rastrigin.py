@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +36,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 from tqdm.auto import tqdm
 
+from sb3_damsgrad.arguments import positive_int
 from sb3_damsgrad.presets import PRESETS, preset
 from sb3_damsgrad.variants import display_name
 
@@ -398,8 +400,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """
     parser.add_argument("--output-dir", type=Path, default=Path("docs/results/rastrigin"), help="folder for the outputs")
     parser.add_argument("--variants", nargs="+", choices=list(PRESETS), default=list(PRESETS), metavar="NAME", help="presets")
-    parser.add_argument("--trials", type=int, default=60, help="Optuna trials per variant")
-    parser.add_argument("--steps", type=int, default=3000, help="optimizer steps per trial")
+    parser.add_argument("--trials", type=positive_int, default=60, help="Optuna trials per variant")
+    parser.add_argument("--steps", type=positive_int, default=3000, help="optimizer steps per trial")
     parser.add_argument("--seed", type=int, default=0, help="seed of the TPE sampler")
     parser.add_argument("--lr-range", type=float, nargs=2, default=LR_RANGE, metavar=("LOW", "HIGH"))
     parser.add_argument("--k-dof-range", type=float, nargs=2, default=K_DOF_RANGE, metavar=("LOW", "HIGH"))
@@ -412,6 +414,10 @@ def main(args: argparse.Namespace) -> int:
     :param args: the parsed options (see :func:`add_arguments`)
     :return: the exit status
     """
+    for option, (low, high) in (("--lr-range", args.lr_range), ("--k-dof-range", args.k_dof_range)):
+        if not 0 < low <= high:  # both are searched on a log scale
+            print(f"sb3-damsgrad rastrigin: error: {option} {low:g} {high:g} must satisfy 0 < LOW <= HIGH", file=sys.stderr)
+            return 2
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     table = run(
         args.output_dir,

@@ -37,6 +37,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
+from sb3_damsgrad.arguments import positive_int, zoo_hyperparameter
 from sb3_damsgrad.variants import TORCH_ADAM, Variant, beta3_argument, expand_variants, variant_argument
 from sb3_damsgrad.zoo import ENVS, damsgrad_hyperparams, zoo_hyperparams
 
@@ -557,7 +558,10 @@ def plot(curves: pd.DataFrame, rates: pd.DataFrame, path: Path, reps: int = 2000
         for (variant, optimizer), group in task_rates.groupby(["variant", "optimizer"]) if len(task_rates) else []:
             mean = group.groupby("timesteps")["rate"].mean()
             style = "-" if optimizer in ("critic", "policy") else ":"
-            ax.plot(mean.index, mean.to_numpy(), style, color=colors.get(variant), label=f"{variant} {optimizer}")
+            marker = "o" if len(mean) == 1 else None  # a line of one record draws nothing
+            ax.plot(
+                mean.index, mean.to_numpy(), style, marker=marker, color=colors.get(variant), label=f"{variant} {optimizer}"
+            )
         ax.set_xlabel("environment steps")
         ax.set_ylabel("v_max replacement rate (mean over seeds)")
         ax.set_ylim(-0.02, 1.02)
@@ -642,16 +646,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     variants_help = "PRESET, PRESET(beta3=V) or torch-adam"
     parser.add_argument("--variants", nargs="+", type=variant_argument, default=list(DEFAULT_VARIANTS), help=variants_help)
     parser.add_argument("--beta3", nargs="*", type=beta3_argument, default=[], help="extra td-amsgrad beta3 values to sweep")
-    parser.add_argument("--seeds", type=int, default=5, help="number of seeds (0, 1, ...)")
-    parser.add_argument("--steps", type=int, default=20_000, help="environment steps per run")
-    parser.add_argument("--eval-freq", type=int, default=2_000, help="evaluate every this many steps")
-    parser.add_argument("--eval-episodes", type=int, default=5, help="episodes per evaluation")
-    parser.add_argument("--hyperparams", nargs="*", default=[], help="extra rl_zoo3 --hyperparams, e.g. learning_starts:1000")
-    parser.add_argument("--log-freq", type=int, default=1000, help="steps between replacement-rate records")
-    parser.add_argument("--jobs", type=int, default=1, help="runs in parallel")
+    parser.add_argument("--seeds", type=positive_int, default=5, help="number of seeds (0, 1, ...)")
+    parser.add_argument("--steps", type=positive_int, default=20_000, help="environment steps per run")
+    parser.add_argument("--eval-freq", type=positive_int, default=2_000, help="evaluate every this many steps")
+    parser.add_argument("--eval-episodes", type=positive_int, default=5, help="episodes per evaluation")
+    parser.add_argument(
+        "--hyperparams",
+        nargs="*",
+        type=zoo_hyperparameter,
+        default=[],
+        help="extra rl_zoo3 --hyperparams, e.g. learning_starts:1000",
+    )
+    parser.add_argument("--log-freq", type=positive_int, default=1000, help="steps between replacement-rate records")
+    parser.add_argument("--jobs", type=positive_int, default=1, help="runs in parallel")
     parser.add_argument("--backend", choices=["local", "dask"], default="local", help="where runs execute")
     parser.add_argument("--scheduler", default=None, help="dask scheduler address (default: a local cluster)")
-    parser.add_argument("--bootstrap-reps", type=int, default=2000, help="bootstrap replications of the CIs")
+    parser.add_argument("--bootstrap-reps", type=positive_int, default=2000, help="bootstrap replications of the CIs")
     parser.add_argument("--output-dir", type=Path, default=Path("docs/results/rl"), help="output folder")
 
 

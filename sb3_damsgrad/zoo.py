@@ -68,7 +68,10 @@ def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     source = SOURCE_ENV.get(env_id, env_id)
     if source not in table:
         bullet = sorted(env for env in table if "Bullet" in env)
-        raise ValueError(f"rl_zoo3 has no {algo} hyperparameters for env={source!r}; its PyBullet ones: {', '.join(bullet)}")
+        stand_in = f" (nor for {source}, whose values stand in for it)" if source != env_id else ""
+        raise ValueError(
+            f"rl_zoo3 has no {algo} hyperparameters for env={env_id!r}{stand_in}; its PyBullet ones: {', '.join(bullet)}"
+        )
     return dict(table[source])
 
 

@@ -259,3 +259,9 @@ def test_initialization_and_batches_draw_from_different_streams(monkeypatch: pyt
     assert calls[0][0] == model_seed != data_seed
     assert torch.equal(calls[0][1], first_batch(data_seed))
     assert not torch.equal(calls[0][1], first_batch(model_seed))
+
+
+def test_a_learning_rate_damsgrad_refuses_is_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main([*TINY, "--lr", "-1", "--output-dir", str(tmp_path / "out")]) == 2
+    assert "lr=-1.0" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

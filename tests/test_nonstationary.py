@@ -187,3 +187,12 @@ def test_stream_seeds_are_deterministic_and_distinct() -> None:
     seeds = [stream_seeds(seed) for seed in range(5)]
     assert seeds == [stream_seeds(seed) for seed in range(5)]
     assert len({s for pair in seeds for s in pair}) == 10
+
+
+@pytest.mark.parametrize(("option", "name"), [(["--lr", "-1"], "lr=-1.0"), (["--betas", "0.9", "1.0"], "betas=(0.9, 1.0)")])
+def test_learning_settings_damsgrad_refuses_are_usage_errors(
+    option: list[str], name: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main([*TINY, *option, "--output-dir", str(tmp_path / "out")]) == 2
+    assert name in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()  # refused before any run trained

@@ -86,3 +86,23 @@ def test_display_name_and_markdown_table() -> None:
     assert display_name("td-amsgrad(beta3=0.999)") == "td-AmsGrad(beta3=0.999)"
     table = markdown_table(pd.DataFrame({"a": [1.23456, 2.0], "b": ["x", "y"]}))
     assert table == "| a | b |\n|---|---|\n| 1.235 | x |\n| 2 | y |\n"
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--trials", "0"], "argument --trials: 0 must be >= 1"),
+        (["--steps", "-1"], "argument --steps: -1 must be >= 1"),
+        (["--lr-range", "5", "1"], "--lr-range 5 1 must satisfy 0 < LOW <= HIGH"),
+        (["--k-dof-range", "0", "10"], "--k-dof-range 0 10 must satisfy 0 < LOW <= HIGH"),
+    ],
+)
+def test_bad_options_are_usage_errors(
+    options: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    try:
+        status = main(["rastrigin", *options, "--output-dir", str(tmp_path / "out")])
+    except SystemExit as exit_:  # argparse's own usage errors
+        status = exit_.code
+    assert status == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -112,6 +112,12 @@ def test_bootstrap_cis_are_reproducible_and_leave_numpy_alone() -> None:
         (["--algos", "sacc"], "algo='sacc'"),
         (["--envs", "InvertedPendulumBulletEnv-v1"], "env='InvertedPendulumBulletEnv-v1'"),
         (["--eval-freq", "300"], "never be evaluated"),
+        (["--seeds", "0"], "argument --seeds: 0 must be >= 1"),
+        (["--eval-episodes", "0"], "argument --eval-episodes: 0 must be >= 1"),
+        (["--jobs", "0"], "argument --jobs: 0 must be >= 1"),
+        (["--hyperparams", "nocolon"], "'nocolon' is not name:value"),
+        (["--hyperparams", "gamma:(0.9"], "is not a Python expression"),
+        (["--algos", "crossq"], "crossq hyperparameters for env='InvertedPendulumBulletEnv-v0' (nor for"),
     ],
 )
 def test_misspelt_options_fail_with_a_message_before_any_run(

@@ -107,6 +107,15 @@ def test_swap_on_entropy_keeps_state_of_a_resumed_run(tmp_path: Path) -> None:
         assert torch.equal(before["state"][0][key], after["state"][0][key])
 
 
+def test_swap_callback_names_a_misspelt_optimizer_or_attribute() -> None:
+    with pytest.raises(ValueError, match="td-adamsgrad"):
+        SwapOptimizerCallback("td-adamsgrad")
+    model = make_model("sac", optimizer_class=TdAmsGrad)
+    with pytest.raises(ValueError, match=r"only=\['ent_coef'\] names no optimizer of this SAC"):
+        model.learn(0, callback=SwapOptimizerCallback(only=["ent_coef"]))
+    model.learn(0, callback=SwapOptimizerCallback())  # the entropy optimizer's own name is fine
+
+
 def test_learning_rate_schedule_still_drives_lr() -> None:
     model = PPO("MlpPolicy", "Pendulum-v1", n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu",
                 learning_rate=lambda remaining: 1e-3 * remaining, policy_kwargs=dict(optimizer_class=TdAmsGrad))  # fmt: skip
