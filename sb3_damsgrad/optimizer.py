@@ -467,9 +467,9 @@ def _fused_damsgrad(
             # The kernel applies m <- b * m + (1 - b) * g with b = _KERNEL_BETA1. Moving m beforehand
             # to m' = m + c * (g - m), c = ((1 - beta_w) - (1 - b)) / b, makes that
             # beta_w * m + (1 - beta_w) * g. With b close to 1, c lies in (-2^-24, 1]: m' barely
-            # extrapolates, so an outlier's g costs m about 2^-48 |g| to cancellation (with
-            # b = beta1, its c of 1 - 1 / beta1 would cost 0.1 |g| ulp). c is taken from 1 - beta_w,
-            # not as 1 - beta_w / b, which cancels for beta_w near 1.
+            # extrapolates, so an outlier's g costs m only about 2^-48 |g| to cancellation (with
+            # b = beta1 = 0.9 its c would be near 1 - 1 / 0.9, and m' as large as 0.1 |g|). c is taken
+            # from 1 - beta_w, not as 1 - beta_w / b, which cancels for beta_w near 1.
             rest_weights = one_minus_beta_w[rest] if alone else one_minus_beta_w
             pre_weights = ((rest_weights - (1.0 - _KERNEL_BETA1)) / _KERNEL_BETA1).to(params[0].dtype).unbind()
             exp_avgs = [bucket.exp_avgs[i] for i in rest] if alone else bucket.exp_avgs
