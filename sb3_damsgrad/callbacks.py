@@ -9,7 +9,7 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_damsgrad.agents import ENTROPY_OPTIMIZER, agent_optimizers, optimizer_label, swap_optimizer
-from sb3_damsgrad.optimizer import DAmsGrad
+from sb3_damsgrad.optimizer import DAmsGrad, validate_track_every
 from sb3_damsgrad.presets import preset
 
 __all__ = ["SwapOptimizerCallback", "VmaxReplacementCallback"]
@@ -49,10 +49,8 @@ class VmaxReplacementCallback(BaseCallback):
         super().__init__(verbose)
         if log_freq < 1:
             raise ValueError(f"log_freq={log_freq} must be >= 1")
-        if not isinstance(track_every, int) or isinstance(track_every, bool) or track_every < 1:
-            raise ValueError(f"track_every={track_every!r} must be an integer >= 1")
         self.log_freq = log_freq
-        self.track_every = track_every
+        self.track_every = validate_track_every(track_every)  # as the optimizer will check it
         self.per_layer = per_layer
         self.diagnostics = diagnostics
         self.optimizers: dict[str, DAmsGrad] = {}
@@ -186,14 +184,14 @@ class SwapOptimizerCallback(BaseCallback):
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
-        preset(optimizer)  # a misspelt name fails here, not when training starts
         self.optimizer = optimizer
+        self.optimizer_class = preset(optimizer)  # a misspelt name fails here, not when training starts
         self.only = tuple(only)
         self.optimizer_kwargs = dict(optimizer_kwargs or {})
         self.swapped: list[str] = []
 
     def _on_training_start(self) -> None:
-        cls = preset(self.optimizer)
+        cls = self.optimizer_class
         optimizers = agent_optimizers(self.model)
         # the entropy optimizer may be absent (a fixed ent_coef, an on-policy agent); other names are typos
         unknown = sorted(name for name in self.only if name not in optimizers and name != ENTROPY_OPTIMIZER)

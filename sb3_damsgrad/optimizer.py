@@ -37,7 +37,14 @@ from torch.optim.optimizer import (
     _get_value,
 )
 
-__all__ = ["IMPLEMENTATIONS", "DAmsGrad", "ReplacementCount", "validate_hyperparameters", "validate_learning"]
+__all__ = [
+    "IMPLEMENTATIONS",
+    "DAmsGrad",
+    "ReplacementCount",
+    "validate_hyperparameters",
+    "validate_learning",
+    "validate_track_every",
+]
 
 #: the hyperparameters each param group carries, beside ``params``
 _GROUP_KEYS = ("lr", "betas", "beta3", "eps", "weight_decay", "k_dof")
@@ -97,7 +104,11 @@ def validate_learning(lr: float, betas: tuple[float, float]) -> None:
     validate_hyperparameters(dict(lr=lr, betas=betas, beta3=1.0, eps=0.0, weight_decay=0.0, k_dof=math.inf))
 
 
-def _validate_track_every(track_every: Any) -> int:
+def validate_track_every(track_every: Any) -> int:
+    """``track_every`` as an int, or a ``ValueError`` naming it unless it is an integer >= 1.
+
+    :param track_every: count replacements on every this many steps
+    """
     if not isinstance(track_every, (int, np.integer)) or isinstance(track_every, bool) or track_every < 1:
         raise ValueError(f"Invalid track_every={track_every!r}: it must be an integer >= 1")
     return int(track_every)
@@ -616,7 +627,7 @@ class DAmsGrad(Optimizer):
 
     @track_every.setter
     def track_every(self, value: int) -> None:
-        self._track_every = _validate_track_every(value)
+        self._track_every = validate_track_every(value)
 
     def _check_group(self, index: int, group: dict[str, Any]) -> None:
         """Validate a param group's hyperparameters again if they changed since its last step (an LR
@@ -749,10 +760,7 @@ class DAmsGrad(Optimizer):
 
     def _new_bucket(self, group: dict[str, Any], params: list[Tensor], indices: list[int]) -> _Bucket:
         path = self._path(group, params)
-        fused = path == "fused"
-        if fused:
-            for p in params:
-                self._check_fused(p)
+        fused = path == "fused"  # step has refused what fused=True cannot take
         beta1 = group["betas"][0]
         step_dtype = _get_scalar_dtype(is_fused=fused)
         # torch's fused kernel reads `step` on the parameter's device; the other paths read it on the host
