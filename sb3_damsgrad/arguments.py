@@ -7,6 +7,12 @@ import argparse
 
 __all__ = ["positive_int", "zoo_hyperparameter"]
 
+#: the rl_zoo3 hyperparameters the optimizer variants write, with what they hold
+VARIANT_KEYS = {
+    "policy_kwargs": "its optimizer_class and optimizer_kwargs",
+    "callback": "the replacement-rate and optimizer-swap callbacks",
+}
+
 
 def positive_int(text: str) -> int:
     """An integer >= 1.
@@ -24,13 +30,17 @@ def positive_int(text: str) -> int:
 
 def zoo_hyperparameter(text: str) -> str:
     """An rl_zoo3 ``--hyperparams`` entry, ``name:value``, whose value is a Python expression (rl_zoo3
-    evaluates it); returned unchanged.
+    evaluates it) and whose name is not one the variants set (:data:`VARIANT_KEYS`); returned unchanged.
 
     :param text: the value given on the command line
     """
     name, colon, value = text.partition(":")
     if not colon or not name or not value:
         raise argparse.ArgumentTypeError(f"{text!r} is not name:value (e.g. learning_starts:1000)")
+    if name in VARIANT_KEYS:
+        # rl_zoo3 replaces the whole entry, and with it each variant's optimizer or callbacks
+        holds = VARIANT_KEYS[name]
+        raise argparse.ArgumentTypeError(f"{name!r} cannot be overridden: it holds what each variant sets ({holds})")
     try:
         compile(value, "<hyperparams>", "eval")
     except SyntaxError:

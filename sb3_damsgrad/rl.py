@@ -39,7 +39,7 @@ import yaml
 
 from sb3_damsgrad.arguments import positive_int, zoo_hyperparameter
 from sb3_damsgrad.variants import TORCH_ADAM, Variant, beta3_argument, expand_variants, variant_argument
-from sb3_damsgrad.zoo import ENVS, damsgrad_hyperparams, zoo_hyperparams
+from sb3_damsgrad.zoo import ENVS, damsgrad_hyperparams
 
 __all__ = ["Run", "RunConfig", "add_arguments", "check_resumable", "main", "plan", "report", "run_all"]
 
@@ -120,12 +120,13 @@ def write_hyperparams(run: Run, config: RunConfig) -> Path:
 
 
 def recorded_settings(info: dict[str, Any]) -> dict[str, Any]:
-    """The settings a finished run was trained with, read back from the command in its ``run.json``.
+    """The settings a finished run was trained with, read back from the command line in its ``run.json``.
 
     :param info: the content of ``run.json``
     :return: ``steps``, ``eval_freq``, ``eval_episodes`` and ``overrides``, as in :class:`RunConfig`
     """
-    tokens = str(info["command"]).split()
+    # runs written before "args" was kept have only the command, whose overrides had no spaces
+    tokens = [str(token) for token in info["args"]] if "args" in info else str(info["command"]).split()
     after = {flag: tokens[tokens.index(flag) + 1] for flag in ("-n", "--eval-freq", "--eval-episodes")}
     # --hyperparams comes last (see command)
     overrides = tuple(tokens[tokens.index("--hyperparams") + 1 :]) if "--hyperparams" in tokens else ()
@@ -211,7 +212,8 @@ def execute(run: Run, config: RunConfig, hyperparams_file: Path) -> dict[str, An
         **{k: v for k, v in asdict(run).items() if k != "variant"},
         "variant": run.variant.name,
         "beta3": run.variant.hyperparameters()[0],
-        "command": " ".join(args),
+        "command": shlex.join(args),
+        "args": args,
         "wall_time_s": round(wall, 1),
         "optimizer_updates": optimizer_updates(_model_zip(folder)),
         "python": platform.python_version(),
@@ -697,9 +699,8 @@ def main(args: argparse.Namespace) -> int:
     try:  # a misspelt algo or env, or settings that cannot give a report, fail here, before any run starts
         if args.eval_freq > args.steps:
             raise ValueError(f"--eval-freq {args.eval_freq} > --steps {args.steps}: the runs would never be evaluated")
-        for algo in args.algos:
-            for env in args.envs:
-                zoo_hyperparams(algo, env)
+        for algo, env, variant in sorted({(run.algo, run.env, run.variant) for run in runs}, key=str):
+            damsgrad_hyperparams(algo, env, variant.preset, config.log_freq, beta3=variant.beta3)
         check_resumable(runs, config)
     except ValueError as error:
         print(f"sb3-damsgrad rl: error: {error}", file=sys.stderr)

@@ -30,7 +30,7 @@ import optuna
 from rl_zoo3 import hyperparams_opt
 
 from sb3_damsgrad.optimizer import DAmsGrad
-from sb3_damsgrad.zoo import SB3_ADAM_KWARGS
+from sb3_damsgrad.zoo import NO_OPTIMIZER_ALGOS, SB3_ADAM_KWARGS
 
 __all__ = ["install", "sample_optimizer_params"]
 
@@ -91,7 +91,7 @@ def install() -> None:
     samplers: dict[str, _Sampler] = hyperparams_opt.HYPERPARAMS_SAMPLER  # type: ignore[assignment]
     converters: dict[str, _Converter] = hyperparams_opt.HYPERPARAMS_CONVERTER  # type: ignore[assignment]
     for algo, sampler in list(samplers.items()):
-        if algo == "ars":
+        if algo in NO_OPTIMIZER_ALGOS:
             continue
         if not getattr(sampler, "damsgrad", False):
             samplers[algo] = _with_optimizer(sampler, algo)

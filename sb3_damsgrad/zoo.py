@@ -13,6 +13,7 @@ any other ExperimentManager user without an extra flag.
 from __future__ import annotations
 
 import argparse
+import ast
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,8 @@ ENVS = ("InvertedPendulumBulletEnv-v0", "InvertedPendulumSwingupBulletEnv-v0", "
 SOURCE_ENV = {"InvertedPendulumBulletEnv-v0": "InvertedPendulumSwingupBulletEnv-v0"}
 #: every variant a YAML set can be written for
 VARIANTS = (TORCH_ADAM, *PRESETS)
+#: rl_zoo3 algorithms without a gradient optimizer (ARS searches in parameter space)
+NO_OPTIMIZER_ALGOS = ("ars",)
 #: algorithms whose entropy coefficient has its own, hard-coded Adam
 ENTROPY_ALGOS = ("sac", "tqc", "crossq")
 #: on-policy algorithms, whose ActorCriticPolicy gives torch Adam eps=1e-5
@@ -86,15 +89,23 @@ def policy_kwargs_string(zoo_policy_kwargs: str | None, variant: str, algo: str,
     if variant == TORCH_ADAM:
         return zoo_policy_kwargs
     inner = (zoo_policy_kwargs or "dict()").strip()
-    if not (inner.startswith("dict(") and inner.endswith(")")):
-        raise ValueError(f"cannot extend policy_kwargs={zoo_policy_kwargs!r}: expected 'dict(...)'")
+    try:
+        call = ast.parse(inner, mode="eval").body
+    except SyntaxError:
+        call = None
+    if not (isinstance(call, ast.Call) and isinstance(call.func, ast.Name) and call.func.id == "dict" and not call.args):
+        raise ValueError(f"cannot extend policy_kwargs={zoo_policy_kwargs!r}: expected 'dict(name=value, ...)'")
+    chosen = sorted({str(keyword.arg) for keyword in call.keywords} & {"optimizer_class", "optimizer_kwargs"})
+    if chosen:
+        # such an entry was tuned for its own optimizer (e.g. A2C's RMSpropTFLike), whose settings do not carry over
+        raise ValueError(f"policy_kwargs={zoo_policy_kwargs!r} already sets {', '.join(chosen)}: no {variant} variant of it")
     extra = f"optimizer_class=__import__('sb3_damsgrad').{PRESETS[variant].__name__}"
     optimizer_kwargs = [f"{key}={value!r}" for key, value in SB3_ADAM_KWARGS.get(algo, {}).items()]
     if beta3 is not None:
         optimizer_kwargs.append(f"beta3={beta3!r}")
     if optimizer_kwargs:
         extra += f", optimizer_kwargs=dict({', '.join(optimizer_kwargs)})"
-    body = inner[len("dict(") : -1].strip()
+    body = inner[inner.index("(") + 1 : inner.rindex(")")].strip().removesuffix(",").rstrip()  # some end in ", )"
     return f"dict({body + ', ' if body else ''}{extra})"
 
 
@@ -118,8 +129,13 @@ def damsgrad_hyperparams(
     """
     if variant not in VARIANTS:
         raise ValueError(f"Unknown variant={variant!r}; choose one of {list(VARIANTS)}")
+    if algo in NO_OPTIMIZER_ALGOS and variant != TORCH_ADAM:
+        raise ValueError(f"algo={algo!r} trains without a gradient optimizer: it has no {variant} variant")
     params = zoo_hyperparams(algo, env_id)
-    kwargs = policy_kwargs_string(params.get("policy_kwargs"), variant, algo, beta3)
+    try:
+        kwargs = policy_kwargs_string(params.get("policy_kwargs"), variant, algo, beta3)
+    except ValueError as error:
+        raise ValueError(f"rl_zoo3's {algo} entry for {env_id}: {error}") from None
     if kwargs is not None:
         params["policy_kwargs"] = kwargs
     if algo == "a2c" and variant == TORCH_ADAM:

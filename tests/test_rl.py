@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shlex
 from pathlib import Path
 
 import pandas as pd
@@ -54,6 +55,7 @@ def test_rl_runs_reports_and_resumes(tmp_path: Path) -> None:
     assert run_json.stat().st_mtime_ns == before
     info = json.loads(run_json.read_text())
     assert "-m rl_zoo3.train" in info["command"] and info["wall_time_s"] > 0
+    assert shlex.split(info["command"]) == info["args"]  # the command line, quoted as a shell takes it
 
 
 @pytest.mark.parametrize(
@@ -72,6 +74,18 @@ def test_rl_refuses_to_resume_with_other_settings(
     before = run_json.stat().st_mtime_ns
     assert main(["rl", *changed]) == 2
     assert message in capsys.readouterr().err and run_json.stat().st_mtime_ns == before
+
+
+def test_a_finished_run_with_a_spaced_override_is_resumed(tmp_path: Path) -> None:
+    from sb3_damsgrad.rl import Run, RunConfig, check_resumable, command, recorded_settings
+
+    config = RunConfig(tmp_path, steps=200, eval_freq=100, overrides=("train_freq:(1, 'episode')", "gamma:0.9"))
+    run = Run("td3", "InvertedPendulumBulletEnv-v0", parse_variant("td-amsgrad"), 0)
+    args = command(run, config, tmp_path / "td3.yml")
+    run.folder(config).mkdir(parents=True)
+    (run.folder(config) / "run.json").write_text(json.dumps({"command": " ".join(args), "args": args}))
+    assert recorded_settings(json.loads((run.folder(config) / "run.json").read_text()))["overrides"] == config.overrides
+    check_resumable([run], config)  # the same settings: nothing to refuse
 
 
 def test_rl_on_a_local_dask_cluster(tmp_path: Path) -> None:
@@ -118,6 +132,11 @@ def test_bootstrap_cis_are_reproducible_and_leave_numpy_alone() -> None:
         (["--hyperparams", "nocolon"], "'nocolon' is not name:value"),
         (["--hyperparams", "gamma:(0.9"], "is not a Python expression"),
         (["--algos", "crossq"], "crossq hyperparameters for env='InvertedPendulumBulletEnv-v0' (nor for"),
+        # rl_zoo3 would replace the whole entry, and with it the variant's optimizer or its callbacks
+        (["--hyperparams", "policy_kwargs:dict(net_arch=[64, 64])"], "'policy_kwargs' cannot be overridden"),
+        (["--hyperparams", "callback:[]"], "'callback' cannot be overridden"),
+        (["--algos", "ars", "--envs", "HalfCheetahBulletEnv-v0"], "algo='ars' trains without a gradient optimizer"),
+        (["--algos", "a2c", "--envs", "atari"], "already sets optimizer_class"),
     ],
 )
 def test_misspelt_options_fail_with_a_message_before_any_run(

@@ -57,6 +57,16 @@ def test_only_the_optimizer_differs_from_rl_zoo3(algo: str, variant: str) -> Non
         assert our_kwargs == their_kwargs
 
 
+def test_policy_kwargs_with_a_trailing_comma_stay_python() -> None:
+    # rl_zoo3 writes some entries as "dict(..., lstm_hidden_size=128, )"
+    kwargs = damsgrad_hyperparams("ppo_lstm", "HalfCheetahBulletEnv-v0", "td-amsgrad")["policy_kwargs"]
+    theirs = zoo_hyperparams("ppo_lstm", "HalfCheetahBulletEnv-v0")["policy_kwargs"]
+    assert theirs.replace(" ", "").endswith(",)")
+    ours = eval(kwargs, {"nn": torch.nn})
+    assert ours.pop("optimizer_class") is TdAmsGrad and ours.pop("optimizer_kwargs") == {"eps": 1e-5}
+    assert ours == eval(theirs, {"nn": torch.nn})
+
+
 def test_the_default_yamls_are_td_amsgrad() -> None:
     for algo in ALGOS:
         table = yaml.safe_load((ROOT / "hyperparams" / f"{algo}.yml").read_text())
