@@ -523,6 +523,26 @@ def improvement_table(finals: pd.DataFrame, proposal: str = PROPOSAL, reps: int 
     return pd.DataFrame(rows)
 
 
+def mean_over_seeds(rates: pd.DataFrame) -> pd.Series:
+    """The replacement rate averaged across seeds, by environment step.
+
+    The rates reach the logs at the agent's dumps, which for off-policy agents follow episode ends
+    and so differ from seed to seed. Each seed's rates are interpolated linearly onto every step at
+    which any seed recorded one, within the steps all seeds cover, so that each point averages all
+    seeds rather than the one seed that happened to record there.
+
+    :param rates: the rows of one variant and optimizer from :func:`load_replacement_rates`
+    :return: the mean rate, indexed by environment step
+    """
+    by_seed = [group.sort_values("timesteps") for _, group in rates.groupby("seed")]
+    first = max(group["timesteps"].iloc[0] for group in by_seed)
+    last = min(group["timesteps"].iloc[-1] for group in by_seed)
+    steps = np.unique(rates["timesteps"].to_numpy())
+    steps = steps[(steps >= first) & (steps <= last)]
+    mean = np.mean([np.interp(steps, group["timesteps"], group["rate"]) for group in by_seed], axis=0)
+    return pd.Series(mean, index=pd.Index(steps, name="timesteps"), name="rate")
+
+
 def plot(curves: pd.DataFrame, rates: pd.DataFrame, path: Path, reps: int = 2000, seed: int = 0) -> None:
     """Learning curves (IQM across seeds, 95% CIs) above the replacement rates, one column per task.
 
@@ -558,7 +578,7 @@ def plot(curves: pd.DataFrame, rates: pd.DataFrame, path: Path, reps: int = 2000
         ax = axes[1, column]
         task_rates = rates[(rates["algo"] == algo) & (rates["env"] == env)] if len(rates) else rates
         for (variant, optimizer), group in task_rates.groupby(["variant", "optimizer"]) if len(task_rates) else []:
-            mean = group.groupby("timesteps")["rate"].mean()
+            mean = mean_over_seeds(group)
             style = "-" if optimizer in ("critic", "policy") else ":"
             marker = "o" if len(mean) == 1 else None  # a line of one record draws nothing
             ax.plot(

@@ -161,3 +161,19 @@ def test_paired_differences_pair_runs_by_seed_not_by_position() -> None:
     assert row["paired_difference"] == pytest.approx(1.0)
     assert row["difference_ci_low"] == pytest.approx(1.0) and row["difference_ci_high"] == pytest.approx(1.0)
     assert row["higher_on_seeds"] == "3/3"
+
+
+def test_replacement_rates_average_every_seed_where_their_records_do_not_line_up() -> None:
+    from sb3_damsgrad.rl import mean_over_seeds
+
+    # off-policy agents dump at episode ends, which differ from seed to seed
+    rows = [(0, 100, 0.5), (0, 213, 0.3), (0, 336, 0.1), (1, 116, 0.9), (1, 218, 0.7), (1, 317, 0.5)]
+    rates = pd.DataFrame(rows, columns=["seed", "timesteps", "rate"])
+    mean = mean_over_seeds(rates)
+    assert list(mean.index) == [116, 213, 218, 317]  # where both seeds have rates to interpolate between
+    seed0_at_116 = 0.5 + (0.3 - 0.5) * 16 / 113
+    assert mean[116] == pytest.approx((seed0_at_116 + 0.9) / 2)
+    seed1_at_213 = 0.9 + (0.7 - 0.9) * 97 / 102
+    assert mean[213] == pytest.approx((0.3 + seed1_at_213) / 2)
+    aligned = pd.DataFrame([(0, 10, 0.2), (0, 20, 0.4), (1, 10, 0.6), (1, 20, 1.0)], columns=["seed", "timesteps", "rate"])
+    pd.testing.assert_series_equal(mean_over_seeds(aligned), aligned.groupby("timesteps")["rate"].mean())
