@@ -16,7 +16,7 @@ from stable_baselines3.common.save_util import recursive_getattr, recursive_seta
 from sb3_damsgrad.optimizer import DAmsGrad
 from sb3_damsgrad.presets import preset
 
-__all__ = ["ENTROPY_OPTIMIZER", "agent_optimizers", "optimizer_label", "swap_optimizer"]
+__all__ = ["ENTROPY_OPTIMIZER", "agent_optimizers", "optimizer_label", "resolve_optimizer", "swap_optimizer"]
 
 #: the attribute of SAC, TQC and CrossQ that holds the hard-coded Adam of the entropy coefficient
 ENTROPY_OPTIMIZER = "ent_coef_optimizer"
@@ -44,8 +44,16 @@ def optimizer_label(attribute: str) -> str:
     return attribute.removesuffix(".optimizer").removesuffix("_optimizer")
 
 
-def _resolve(optimizer_class: type[torch.optim.Optimizer] | str) -> type[torch.optim.Optimizer]:
-    return preset(optimizer_class) if isinstance(optimizer_class, str) else optimizer_class
+def resolve_optimizer(optimizer_class: type[torch.optim.Optimizer] | str) -> type[torch.optim.Optimizer]:
+    """An optimizer class, given as itself or as a preset name such as ``"td-amsgrad"``.
+
+    :param optimizer_class: a :class:`torch.optim.Optimizer` subclass or a preset name
+    """
+    if isinstance(optimizer_class, str):
+        return preset(optimizer_class)
+    if not (isinstance(optimizer_class, type) and issubclass(optimizer_class, torch.optim.Optimizer)):
+        raise ValueError(f"optimizer_class={optimizer_class!r} is neither a torch optimizer class nor a preset name")
+    return optimizer_class
 
 
 def swap_optimizer(
@@ -76,7 +84,7 @@ def swap_optimizer(
         they win over those in the old state dict
     :return: the attribute paths of the optimizers that were swapped
     """
-    cls = _resolve(optimizer_class)
+    cls = resolve_optimizer(optimizer_class)
     optimizers = agent_optimizers(model)
     unknown = sorted(set(only or ()) - set(optimizers))
     if unknown:

@@ -8,11 +8,15 @@ from typing import Any
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_damsgrad.agents import ENTROPY_OPTIMIZER, agent_optimizers, optimizer_label, swap_optimizer
+from sb3_damsgrad.agents import ENTROPY_OPTIMIZER, agent_optimizers, optimizer_label, resolve_optimizer, swap_optimizer
 from sb3_damsgrad.optimizer import DAmsGrad, validate_track_every
-from sb3_damsgrad.presets import preset
 
-__all__ = ["SwapOptimizerCallback", "VmaxReplacementCallback"]
+__all__ = ["POLICY_OPTIMIZER", "SwapOptimizerCallback", "VmaxReplacementCallback"]
+
+#: ``SwapOptimizerCallback(optimizer=...)``: the class and d-AmsGrad hyperparameters of the policy's optimizer
+POLICY_OPTIMIZER = "policy"
+#: the hyperparameters d-AmsGrad adds to Adam's; ``"policy"`` copies these (lr, betas and eps stay SB3's)
+DAMSGRAD_OWN = ("beta3", "k_dof")
 
 
 class VmaxReplacementCallback(BaseCallback):
@@ -164,35 +168,60 @@ class SwapOptimizerCallback(BaseCallback):
 
         callback:
           - sb3_damsgrad.SwapOptimizerCallback:
-              optimizer: td-amsgrad
+              optimizer: policy
               only: [ent_coef_optimizer]
           - sb3_damsgrad.VmaxReplacementCallback
 
-    An optimizer that already has the requested class is left alone, so a resumed run keeps its state.
+    ``optimizer: policy`` (:data:`POLICY_OPTIMIZER`) takes the class of the policy's own
+    optimizer and its ``beta3`` and ``k_dof``, so the whole agent uses one optimizer, also in a
+    ``rl_zoo3 train -optimize`` trial, which samples them (:mod:`sb3_damsgrad.tuning`). An optimizer
+    that already has the requested class is left alone, so a resumed run keeps its state.
 
-    :param optimizer: preset name (``td-amsgrad``, ``t-amsgrad``, ...) of the new optimizer
+    :param optimizer: preset name (``td-amsgrad``, ``t-amsgrad``, ...) or class of the new
+        optimizer, or ``"policy"``
     :param only: attribute paths to swap; default ``[ent_coef_optimizer]``
-    :param optimizer_kwargs: hyperparameters of the new optimizer
+    :param optimizer_kwargs: hyperparameters of the new optimizer (with ``"policy"``: they win over
+        the policy's)
     :param verbose: verbosity level: 1 prints what was swapped
     """
 
     def __init__(
         self,
-        optimizer: str = "td-amsgrad",
+        optimizer: str | type[torch.optim.Optimizer] = "td-amsgrad",
         only: list[str] | tuple[str, ...] = (ENTROPY_OPTIMIZER,),
         optimizer_kwargs: dict[str, Any] | None = None,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
         self.optimizer = optimizer
-        self.optimizer_class = preset(optimizer)  # a misspelt name fails here, not when training starts
+        # a misspelt name fails here, not when training starts; the policy's optimizer is known only then
+        self.optimizer_class = None if optimizer == POLICY_OPTIMIZER else resolve_optimizer(optimizer)
         self.only = tuple(only)
         self.optimizer_kwargs = dict(optimizer_kwargs or {})
         self.swapped: list[str] = []
 
+    def _policy_optimizer(
+        self, optimizers: dict[str, torch.optim.Optimizer]
+    ) -> tuple[type[torch.optim.Optimizer], dict[str, Any]]:
+        """The class of the policy's optimizer and its own hyperparameters, under this callback's ``optimizer_kwargs``."""
+        policy = self.model.policy
+        cls = policy.optimizer_class
+        if not (isinstance(cls, type) and issubclass(cls, DAmsGrad)):
+            # e.g. rl_zoo3 -i, which builds a loaded agent with the optimizer it was saved with
+            raise ValueError(
+                f"optimizer={POLICY_OPTIMIZER!r} follows the policy's optimizer, but this {type(self.model).__name__}'s "
+                f"is {getattr(cls, '__name__', cls)}, not a DAmsGrad: name a preset, with only={sorted(optimizers)} "
+                "to swap them all"
+            )
+        own = {key: value for key, value in policy.optimizer_kwargs.items() if key in DAMSGRAD_OWN}
+        return cls, {**own, **self.optimizer_kwargs}
+
     def _on_training_start(self) -> None:
-        cls = self.optimizer_class
         optimizers = agent_optimizers(self.model)
+        if self.optimizer_class is None:
+            cls, kwargs = self._policy_optimizer(optimizers)
+        else:
+            cls, kwargs = self.optimizer_class, self.optimizer_kwargs
         # the entropy optimizer may be absent (a fixed ent_coef, an on-policy agent); other names are typos
         unknown = sorted(name for name in self.only if name not in optimizers and name != ENTROPY_OPTIMIZER)
         if unknown:
@@ -200,7 +229,7 @@ class SwapOptimizerCallback(BaseCallback):
                 f"only={unknown} names no optimizer of this {type(self.model).__name__}; it has {sorted(optimizers)}"
             )
         todo = tuple(name for name, opt in optimizers.items() if name in self.only and type(opt) is not cls)
-        self.swapped = swap_optimizer(self.model, cls, only=todo, **self.optimizer_kwargs) if todo else []
+        self.swapped = swap_optimizer(self.model, cls, only=todo, **kwargs) if todo else []
         if self.verbose >= 1:
             print(f"SwapOptimizerCallback: {self.swapped or 'nothing to swap'} -> {cls.__name__}")
 

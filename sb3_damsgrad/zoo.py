@@ -20,6 +20,7 @@ from typing import Any
 
 import yaml
 
+from sb3_damsgrad.callbacks import POLICY_OPTIMIZER
 from sb3_damsgrad.presets import PRESETS
 from sb3_damsgrad.variants import TORCH_ADAM
 
@@ -118,8 +119,9 @@ def damsgrad_hyperparams(
 ) -> dict[str, Any]:
     """rl_zoo3's hyperparameters with only the optimizer changed, and the replacement callback on.
 
-    For SAC, TQC and CrossQ the entropy-coefficient optimizer is swapped to the same variant by
-    :class:`~sb3_damsgrad.SwapOptimizerCallback`, so the whole agent uses one optimizer.
+    For SAC, TQC and CrossQ the entropy-coefficient optimizer is swapped to the policy's by
+    :class:`~sb3_damsgrad.SwapOptimizerCallback` (``optimizer: policy``), so the whole agent uses
+    one optimizer.
 
     :param algo: rl_zoo3 algorithm name
     :param env_id: environment id
@@ -143,10 +145,8 @@ def damsgrad_hyperparams(
     if variant != TORCH_ADAM:
         callbacks: list[Any] = []
         if algo in ENTROPY_ALGOS:
-            swap: dict[str, Any] = {"optimizer": variant}
-            if beta3 is not None:
-                swap["optimizer_kwargs"] = {"beta3": beta3}
-            callbacks.append({"sb3_damsgrad.SwapOptimizerCallback": swap})
+            # the policy's optimizer, with its beta3 and k_dof: also those an -optimize trial samples
+            callbacks.append({"sb3_damsgrad.SwapOptimizerCallback": {"optimizer": POLICY_OPTIMIZER}})
         callbacks.append({"sb3_damsgrad.VmaxReplacementCallback": {"log_freq": log_freq}})
         params["callback"] = callbacks
     return params

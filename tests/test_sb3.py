@@ -114,6 +114,25 @@ def test_swap_callback_names_a_misspelt_optimizer_or_attribute() -> None:
     with pytest.raises(ValueError, match=r"only=\['ent_coef'\] names no optimizer of this SAC"):
         model.learn(0, callback=SwapOptimizerCallback(only=["ent_coef"]))
     model.learn(0, callback=SwapOptimizerCallback())  # the entropy optimizer's own name is fine
+    with pytest.raises(ValueError, match="optimizer_class=3 is neither"):
+        SwapOptimizerCallback(3)  # type: ignore[arg-type]
+
+
+def test_swap_callback_takes_a_class_or_follows_the_policy() -> None:
+    model = make_model("sac", optimizer_class=TdAmsGrad, optimizer_kwargs=dict(beta3=0.9995))
+    callback = SwapOptimizerCallback(DAmsGrad, optimizer_kwargs=dict(k_dof=3.0))
+    model.learn(0, callback=callback)
+    assert callback.swapped == [ENTROPY] and type(model.ent_coef_optimizer) is DAmsGrad
+    assert model.ent_coef_optimizer.param_groups[0]["k_dof"] == 3.0
+    model = make_model("sac", optimizer_class=TdAmsGrad, optimizer_kwargs=dict(beta3=0.9995))
+    model.learn(0, callback=SwapOptimizerCallback("policy"))
+    group = model.ent_coef_optimizer.param_groups[0]
+    assert type(model.ent_coef_optimizer) is TdAmsGrad and (group["beta3"], group["k_dof"]) == (0.9995, 1.0)
+    assert group["betas"] == (0.9, 0.999) and group["eps"] == 1e-8  # SB3's entropy Adam's, as before the swap
+    adam_agent = make_model("sac")  # e.g. one that rl_zoo3 -i loaded with the Adam it was saved with
+    with pytest.raises(ValueError, match=r"follows the policy's optimizer, but this SAC's is Adam"):
+        adam_agent.learn(0, callback=SwapOptimizerCallback("policy"))
+    assert type(adam_agent.ent_coef_optimizer) is torch.optim.Adam
 
 
 def test_learning_rate_schedule_still_drives_lr() -> None:

@@ -188,7 +188,27 @@ def test_crossq_variants_keep_sb3s_beta1_and_swap_the_entropy_optimizer() -> Non
         betas[variant] = model.actor.optimizer.param_groups[0]["betas"]
     assert betas["td-amsgrad"] == betas[TORCH_ADAM] == (0.5, 0.999)
     callbacks = damsgrad_hyperparams("crossq", env, "td-amsgrad")["callback"]
-    assert {"sb3_damsgrad.SwapOptimizerCallback": {"optimizer": "td-amsgrad"}} in callbacks
+    assert {"sb3_damsgrad.SwapOptimizerCallback": {"optimizer": "policy"}} in callbacks
+
+
+@pytest.mark.parametrize("algo", ["sac", "tqc"])
+def test_a_tuning_trials_entropy_optimizer_takes_the_trials_beta3_and_k_dof(algo: str) -> None:
+    """Under -optimize the sampled policy_kwargs meet the YAML's callbacks: the entropy optimizer must
+    follow the trial, not the preset the YAML names."""
+    from rl_zoo3.utils import get_callback_list
+    from sb3_contrib import TQC
+    from stable_baselines3 import SAC
+
+    from sb3_damsgrad import DAmsGrad
+
+    entry = yaml.safe_load((ROOT / "hyperparams" / f"{algo}.yml").read_text())["InvertedPendulumBulletEnv-v0"]
+    trial_kwargs = dict(optimizer_class=DAmsGrad, optimizer_kwargs=dict(beta3=0.99, k_dof=50.0))  # as tuning samples them
+    model = {"sac": SAC, "tqc": TQC}[algo]("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(net_arch=[8], **trial_kwargs),
+                                           learning_starts=8, device="cpu", seed=0)  # fmt: skip
+    model.learn(16, callback=get_callback_list(entry))
+    for optimizer in (model.actor.optimizer, model.critic.optimizer, model.ent_coef_optimizer):
+        assert type(optimizer) is DAmsGrad
+        assert (optimizer.param_groups[0]["beta3"], optimizer.param_groups[0]["k_dof"]) == (0.99, 50.0)
 
 
 def test_the_torch_adam_baseline_of_a2c_is_adam() -> None:
