@@ -76,7 +76,8 @@ def swap_optimizer(
     comes back as Adam (holding the saved state) after ``Algo.load``: swap it again after loading,
     or use :class:`~sb3_damsgrad.SwapOptimizerCallback`, which does so when training starts.
 
-    :param model: any SB3 or sb3-contrib algorithm
+    :param model: any SB3 or sb3-contrib algorithm whose optimizers are torch Adam or DAmsGrad (A2C's
+        default RMSprop, whose state has no Adam moments, is refused)
     :param optimizer_class: an optimizer class or a preset name such as ``"td-amsgrad"``
     :param include_entropy: also swap ``ent_coef_optimizer`` where the agent has one
     :param only: swap only these attributes (e.g. ``("ent_coef_optimizer",)``); default all

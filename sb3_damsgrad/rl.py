@@ -249,8 +249,14 @@ Backend = Callable[[list[tuple[Run, Path]], RunConfig, int], Iterable[dict[str, 
 def _local_backend(todo: list[tuple[Run, Path]], config: RunConfig, jobs: int) -> Iterable[dict[str, Any]]:
     with ThreadPoolExecutor(max_workers=jobs) as pool:
         futures: list[Future[dict[str, Any]]] = [pool.submit(execute, run, config, path) for run, path in todo]
-        for future in as_completed(futures):
-            yield future.result()
+        try:
+            for future in as_completed(futures):
+                yield future.result()
+        except BaseException:
+            # a failed run (or a stop) ends the grid: the queued runs do not train first
+            for future in futures:
+                future.cancel()
+            raise
 
 
 def _dask_backend(scheduler: str | None) -> Backend:

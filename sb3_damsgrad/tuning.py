@@ -78,6 +78,9 @@ def _converting_optimizer(converter: _Converter, algo: str) -> _Converter:
     def convert(params: dict[str, Any]) -> dict[str, Any]:
         if "one_minus_beta3" not in params and "k_dof" not in params:
             return converter(params)  # a trial tuned without this module: rl_zoo3's optimizer, as it was tuned
+        missing = [name for name in ("one_minus_beta3", "k_dof") if name not in params]
+        if missing:
+            raise ValueError(f"the trial's params {sorted(params)} lack {missing}: it was not tuned with sb3_damsgrad.tuning")
         params = dict(params)
         optimizer_params = _optimizer_params(params.pop("one_minus_beta3"), params.pop("k_dof"))
         return _with_damsgrad(converter(params), optimizer_params, algo)

@@ -196,7 +196,8 @@ def parse_variant(name: str) -> Variant:
 def expand_variants(
     names: Sequence[str], extra_beta3: Sequence[float] = (), bases: Sequence[str] = ("d-amsgrad", "td-amsgrad")
 ) -> list[Variant]:
-    """The variants named, then each of ``bases`` for each extra ``beta3``, without repeats.
+    """The variants named, then each of ``bases`` for each extra ``beta3``, without repeats: a
+    ``beta3`` a preset already has (``td-amsgrad(beta3=0.99999)``) is that preset, trained once.
 
     :param names: variant names (see :func:`parse_variant`)
     :param extra_beta3: ``beta3`` values to add as ``BASE(beta3=...)``
@@ -205,7 +206,7 @@ def expand_variants(
     swept = [_with_beta3(base, b) for b in extra_beta3 for base in bases]
     variants: dict[tuple[str, float | None], Variant] = {}
     for variant in [*(parse_variant(name) for name in names), *swept]:
-        variants.setdefault((variant.preset, variant.beta3), variant)
+        variants.setdefault((variant.preset, variant.hyperparameters()[0]), variant)
     return list(variants.values())
 
 

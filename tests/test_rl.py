@@ -25,6 +25,10 @@ def test_variants_parse_presets_beta3_and_torch_adam() -> None:
     assert [v.name for v in expand_variants(["t-adam", "td-amsgrad"], [0.999, 0.999], bases=("td-amsgrad",))] == [
         "t-adam", "td-amsgrad", "td-amsgrad(beta3=0.999)",
     ]  # fmt: skip
+    # a beta3 the preset already has is that preset: trained once, not twice under two names
+    assert [v.name for v in expand_variants(["td-amsgrad", "t-adam"], [0.99999, 0.999], bases=("td-amsgrad",))] == [
+        "td-amsgrad", "t-adam", "td-amsgrad(beta3=0.999)",
+    ]  # fmt: skip
     with pytest.raises(ValueError, match="name"):
         parse_variant("sgd")
     with pytest.raises(ValueError, match="beta3"):
@@ -177,3 +181,20 @@ def test_replacement_rates_average_every_seed_where_their_records_do_not_line_up
     assert mean[213] == pytest.approx((0.3 + seed1_at_213) / 2)
     aligned = pd.DataFrame([(0, 10, 0.2), (0, 20, 0.4), (1, 10, 0.6), (1, 20, 1.0)], columns=["seed", "timesteps", "rate"])
     pd.testing.assert_series_equal(mean_over_seeds(aligned), aligned.groupby("timesteps")["rate"].mean())
+
+
+def test_a_failed_run_stops_the_grid_before_the_queued_runs_train(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from sb3_damsgrad import rl
+
+    started = []
+
+    def execute(run: rl.Run, config: rl.RunConfig, path: Path) -> dict[str, object]:
+        started.append(run.seed)
+        raise RuntimeError(f"run {run.seed} failed")
+
+    monkeypatch.setattr(rl, "execute", execute)
+    runs = rl.plan(["td3"], ["InvertedPendulumBulletEnv-v0"], [parse_variant("td-amsgrad")], [0, 1, 2, 3])
+    config = rl.RunConfig(tmp_path, steps=200, eval_freq=100)
+    with pytest.raises(RuntimeError, match="run 0 failed"):
+        list(rl._local_backend([(run, tmp_path / "td3.yml") for run in runs], config, jobs=1))
+    assert started == [0]

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import optuna
 import pytest
 import torch
 import yaml
@@ -127,6 +128,17 @@ def test_a_trials_params_convert_to_damsgrad(algo: str) -> None:
     assert kwargs == sampled["policy_kwargs"]  # the trial re-trains with what it was tuned with
     converter = hyperparams_opt.HYPERPARAMS_CONVERTER[algo]
     assert getattr(converter, "damsgrad", False) and not getattr(converter.__wrapped__, "damsgrad", False)  # type: ignore[attr-defined]
+
+
+def test_a_trial_with_half_of_damsgrads_params_is_refused() -> None:
+    from sb3_damsgrad import tuning
+
+    tuning.install()
+    trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
+    hyperparams_opt.HYPERPARAMS_SAMPLER["td3"](trial, 1, 1, {"using_her_replay_buffer": False})
+    params = {k: v for k, v in trial.params.items() if k != "k_dof"}
+    with pytest.raises(ValueError, match=r"lack \['k_dof'\]"):
+        hyperparams_opt.HYPERPARAMS_CONVERTER["td3"](params)
 
 
 def test_retraining_a_tuned_trial_keeps_damsgrad(tmp_path: Path) -> None:
