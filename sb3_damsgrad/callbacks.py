@@ -61,15 +61,12 @@ class VmaxReplacementCallback(BaseCallback):
         self._param_names: dict[int, str] = {}
         self._last_record = 0
         self._undumped: dict[str, tuple[int, int]] = {}
+        self._looked_again = False
 
     def _on_training_start(self) -> None:
-        self.optimizers = {
-            optimizer_label(name): opt for name, opt in agent_optimizers(self.model).items() if isinstance(opt, DAmsGrad)
-        }
-        for opt in self.optimizers.values():
-            opt.track_replacements = True
-            opt.track_every = self.track_every
-            opt.replacement_counts(reset=True)  # start the window at this training run
+        self.optimizers = {}
+        self._find_optimizers()
+        self._looked_again = False
         self._param_names = {id(p): name for name, p in self.model.policy.named_parameters()}
         log_ent_coef = getattr(self.model, "log_ent_coef", None)
         if log_ent_coef is not None:
@@ -79,7 +76,22 @@ class VmaxReplacementCallback(BaseCallback):
         if self.verbose >= 1:
             print(f"VmaxReplacementCallback: tracking {sorted(self.optimizers) or 'no DAmsGrad optimizer'}")
 
+    def _find_optimizers(self) -> None:
+        """Track every DAmsGrad of the agent, each new one from now on."""
+        found = {optimizer_label(name): opt for name, opt in agent_optimizers(self.model).items() if isinstance(opt, DAmsGrad)}
+        for label, opt in found.items():
+            if self.optimizers.get(label) is not opt:
+                opt.track_replacements = True
+                opt.track_every = self.track_every
+                opt.replacement_counts(reset=True)  # start the window at this training run
+        self.optimizers = found
+
     def _on_step(self) -> bool:
+        if not self._looked_again:
+            # a SwapOptimizerCallback listed after this one swapped when training started, after this
+            # callback looked; no optimizer has stepped before the first environment step
+            self._looked_again = True
+            self._find_optimizers()
         if self.num_timesteps - self._last_record >= self.log_freq:
             self.record()
         return True
@@ -163,8 +175,8 @@ class SwapOptimizerCallback(BaseCallback):
     """Put an agent's optimizers on another optimizer when training starts (see :func:`swap_optimizer`).
 
     Its main use is the entropy-coefficient optimizer of SAC, TQC and CrossQ, which SB3 hard-codes
-    as torch Adam, also after ``Algo.load``: list this callback before
-    :class:`VmaxReplacementCallback` so the latter finds the swapped optimizer. From an RL Zoo YAML::
+    as torch Adam, also after ``Algo.load``; :class:`VmaxReplacementCallback` finds the swapped
+    optimizer whichever of the two is listed first. From an RL Zoo YAML::
 
         callback:
           - sb3_damsgrad.SwapOptimizerCallback:

@@ -135,6 +135,17 @@ def test_swap_callback_takes_a_class_or_follows_the_policy() -> None:
     assert type(adam_agent.ent_coef_optimizer) is torch.optim.Adam
 
 
+def test_rates_of_an_optimizer_swapped_by_a_callback_listed_after_the_rate_callback(tmp_path: Path) -> None:
+    model = make_model("sac", optimizer_class=TdAmsGrad)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    rates = VmaxReplacementCallback(log_freq=32)
+    model.learn(128, callback=[rates, SwapOptimizerCallback()])
+    assert sorted(rates.optimizers) == ["actor", "critic", "ent_coef"]
+    rows = pd.read_csv(tmp_path / "progress.csv")
+    assert rows["damsgrad/ent_coef_replacement_rate"].dropna().between(0, 1).all()
+    assert rows["damsgrad/ent_coef_replacement_rate"].notna().sum() >= 1
+
+
 def test_learning_rate_schedule_still_drives_lr() -> None:
     model = PPO("MlpPolicy", "Pendulum-v1", n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu",
                 learning_rate=lambda remaining: 1e-3 * remaining, policy_kwargs=dict(optimizer_class=TdAmsGrad))  # fmt: skip
