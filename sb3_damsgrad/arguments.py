@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["positive_int", "zoo_hyperparameter"]
+__all__ = ["non_negative_int", "positive_int", "zoo_hyperparameter"]
 
 #: the rl_zoo3 hyperparameters the optimizer variants write, with what they hold
 VARIANT_KEYS = {
@@ -14,18 +14,30 @@ VARIANT_KEYS = {
 }
 
 
+def _int_at_least(text: str, least: int) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"invalid int value: {text!r}") from None
+    if value < least:
+        raise argparse.ArgumentTypeError(f"{value} must be >= {least}")
+    return value
+
+
 def positive_int(text: str) -> int:
     """An integer >= 1.
 
     :param text: the value given on the command line
     """
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"invalid int value: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
-    return value
+    return _int_at_least(text, 1)
+
+
+def non_negative_int(text: str) -> int:
+    """An integer >= 0, such as a seed (numpy and Optuna take no negative one).
+
+    :param text: the value given on the command line
+    """
+    return _int_at_least(text, 0)
 
 
 def zoo_hyperparameter(text: str) -> str:

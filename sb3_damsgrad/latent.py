@@ -44,6 +44,7 @@ updates of each run next to ``1 / (1 - beta3)``) and ``latent.png``.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import multiprocessing
 import platform
@@ -52,7 +53,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from importlib.metadata import version
 from pathlib import Path
 from typing import Any
@@ -64,6 +65,7 @@ from matplotlib.figure import Figure
 from torch import nn
 from tqdm.auto import tqdm
 
+from sb3_damsgrad.arguments import non_negative_int, positive_int
 from sb3_damsgrad.nonstationary import check_seeds, make_network, stream_seeds
 from sb3_damsgrad.optimizer import validate_learning
 from sb3_damsgrad.rastrigin import markdown_table
@@ -114,6 +116,8 @@ METRICS = (
 )
 #: variants of the paper's comparison; the extra beta3 values below are added as td-AmsGrad
 DEFAULT_VARIANTS = ("t-adam", "t-amsgrad", "td-amsgrad")
+#: the settings of the trained runs, next to runs.csv: what --report-only checks its options against
+CONFIG_FILE = "config.json"
 #: 0.99999 forgets on a timescale of 1e5 updates, beyond these runs; the sweep puts the timescale
 #: below (2000) and near (10000) the default number of updates
 EXTRA_BETA3 = (0.9995, 0.9999)
@@ -702,11 +706,12 @@ def run(
     output = Path(output_dir)
     output.mkdir(parents=True, exist_ok=True)
     if report_only:
-        runs, curves = _saved_runs(output, parsed, seeds)
+        runs, curves = saved_runs(output, parsed, seeds, config)
     else:
         runs, curves = run_all(parsed, seeds, config, jobs=jobs, progress=progress)
         runs.to_csv(output / "runs.csv", index=False)
         curves.to_csv(output / "curves.csv", index=False)
+        (output / CONFIG_FILE).write_text(json.dumps(_settings(config), indent=2) + "\n")
     summary = summary_table(runs, parsed, reps)
     summary.to_csv(output / "summary.csv", index=False)
     improvement = improvement_table(runs, reps=reps)
@@ -717,8 +722,26 @@ def run(
     return text
 
 
-def _saved_runs(output: Path, variants: Sequence[Variant], seeds: Sequence[int]) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """``runs.csv`` and ``curves.csv`` of an earlier run, refused unless they hold exactly these runs."""
+def _settings(config: Config) -> dict[str, Any]:
+    """A config as flat ``{"updates": ..., "data.seed": ...}``, in JSON's types."""
+    flat: dict[str, Any] = {}
+    for key, value in json.loads(json.dumps(asdict(config))).items():
+        flat.update({f"{key}.{k}": v for k, v in value.items()} if isinstance(value, dict) else {key: value})
+    return flat
+
+
+def saved_runs(
+    output: Path, variants: Sequence[Variant], seeds: Sequence[int], config: Config
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """``runs.csv`` and ``curves.csv`` of an earlier run, refused unless they hold exactly these runs,
+    trained with ``config`` (the report states its settings).
+
+    :param output: the experiment's folder
+    :param variants: the variants the report is about
+    :param seeds: its seeds
+    :param config: the settings the report states
+    :raises ValueError: naming what differs
+    """
     # round_trip: pandas' default parser can miss a float's last bit, and the tables would move
     runs, curves = (pd.read_csv(output / name, float_precision="round_trip") for name in ("runs.csv", "curves.csv"))
     wanted = sorted((v.name, int(s)) for v in variants for s in seeds)
@@ -726,6 +749,18 @@ def _saved_runs(output: Path, variants: Sequence[Variant], seeds: Sequence[int])
         raise ValueError(
             f"{output / 'runs.csv'} holds other runs than variants={[v.name for v in variants]} x seeds={list(seeds)}"
         )
+    # results written before config.json was kept have only runs.csv's updates to compare
+    path = output / CONFIG_FILE
+    saved = json.loads(path.read_text()) if path.exists() else {"updates": int(runs["updates"].iloc[0])}
+    if set(runs["updates"]) != {saved["updates"]}:
+        counts = sorted(set(runs["updates"]))
+        raise ValueError(f"{output / 'runs.csv'} holds runs of {counts} updates, not all of {saved['updates']}")
+    for key, value in _settings(config).items():
+        if key in saved and saved[key] != value:
+            raise ValueError(
+                f"the runs in {output} were trained with {key}={saved[key]!r}, not {value!r}: "
+                "give the options they were trained with"
+            )
     return runs, curves
 
 
@@ -737,7 +772,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults, data = Config(), DataConfig()
     parser.add_argument("--output-dir", type=Path, default=Path("docs/results/latent"), help="folder for the outputs")
     add_variant_options(parser, DEFAULT_VARIANTS, EXTRA_BETA3, swept="a td-AmsGrad variant")
-    parser.add_argument("--seeds", nargs="+", type=int, default=list(range(10)), help="one run per seed and variant")
+    seeds_help = "one run per seed and variant"
+    parser.add_argument("--seeds", nargs="+", type=non_negative_int, default=list(range(10)), help=seeds_help)
     parser.add_argument("--updates", type=int, default=defaults.updates, help="optimizer updates per run")
     parser.add_argument("--eval-every", type=int, default=defaults.eval_every, help="updates between held-out evaluations")
     parser.add_argument("--log-every", type=int, default=defaults.log_every, help="updates per logged window")
@@ -753,9 +789,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-trajectories", type=int, default=data.train_trajectories, help="training trajectories")
     parser.add_argument("--test-trajectories", type=int, default=data.test_trajectories, help="held-out trajectories")
     parser.add_argument("--length", type=int, default=data.length, help="states per trajectory")
-    parser.add_argument("--data-seed", type=int, default=data.seed, help="seed of the data set")
-    parser.add_argument("--jobs", type=int, default=1, help="parallel training processes (one torch thread each)")
-    parser.add_argument("--bootstrap-reps", type=int, default=2000, help="bootstrap replications of the CIs")
+    parser.add_argument("--data-seed", type=non_negative_int, default=data.seed, help="seed of the data set")
+    parser.add_argument("--jobs", type=positive_int, default=1, help="parallel training processes (one torch thread each)")
+    parser.add_argument("--bootstrap-reps", type=positive_int, default=2000, help="bootstrap replications of the CIs")
     parser.add_argument(
         "--report-only", action="store_true", help="train nothing: write the tables, figure and report from runs.csv"
     )
@@ -797,13 +833,15 @@ def main(args: argparse.Namespace) -> int:
     :param args: the parsed options (see :func:`add_arguments`)
     :return: the exit status
     """
+    variants = expand_variants(args.variants, args.beta3, bases=(PROPOSAL,))
     try:  # a bad option fails here, before any run starts
         config = config_from_args(args)
         check_seeds(args.seeds)
-    except ValueError as error:
+        if args.report_only:
+            saved_runs(args.output_dir, variants, args.seeds, config)
+    except (ValueError, FileNotFoundError) as error:
         print(f"sb3-damsgrad latent: error: {error}", file=sys.stderr)
         return 2
-    variants = expand_variants(args.variants, args.beta3, bases=(PROPOSAL,))
     for beta3 in args.beta3:
         if beta3 <= config.betas[1]:
             print(f"note: beta3={beta3:g} <= beta2={config.betas[1]:g} makes td-AmsGrad t-Adam")

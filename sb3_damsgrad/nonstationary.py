@@ -34,6 +34,7 @@ from matplotlib.transforms import blended_transform_factory
 from torch import nn
 from tqdm.auto import tqdm
 
+from sb3_damsgrad.arguments import non_negative_int, positive_int
 from sb3_damsgrad.optimizer import validate_learning
 from sb3_damsgrad.presets import PRESETS
 from sb3_damsgrad.rastrigin import markdown_table
@@ -424,10 +425,14 @@ def stream_seeds(seed: int) -> tuple[int, int]:
 
 
 def check_seeds(seeds: Sequence[int]) -> None:
-    """Raise a ``ValueError`` if a seed repeats: its runs would be the same run, counted twice.
+    """Raise a ``ValueError`` if a seed is negative (numpy's seed sequences take none) or repeats (its
+    runs would be the same run, counted twice).
 
     :param seeds: the seeds of an experiment
     """
+    negative = [seed for seed in seeds if seed < 0]
+    if negative:
+        raise ValueError(f"seeds={list(seeds)} has negative {negative}: seeds must be >= 0")
     repeated = sorted({seed for seed in seeds if list(seeds).count(seed) > 1})
     if repeated:
         raise ValueError(f"seeds={list(seeds)} repeat {repeated}: each seed is one run per variant")
@@ -480,7 +485,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = Config()
     parser.add_argument("--output-dir", type=Path, default=Path("docs/results/nonstationary"), help="folder for the outputs")
     add_variant_options(parser, list(PRESETS), EXTRA_BETA3, swept="d-AmsGrad and td-AmsGrad variants")
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="one run per seed and variant")
+    parser.add_argument("--seeds", nargs="+", type=non_negative_int, default=[0, 1, 2], help="one run per seed and variant")
     parser.add_argument("--steps", type=int, default=defaults.steps_per_phase, help="optimizer updates per phase")
     parser.add_argument("--scales", nargs="+", type=float, default=list(defaults.scales), help="target scale of each phase")
     parser.add_argument("--lr", type=float, default=defaults.lr, help="learning rate")
@@ -490,7 +495,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--layers", type=int, default=defaults.layers, help="hidden layers")
     parser.add_argument("--input-dim", type=int, default=defaults.input_dim, help="input dimension of the target")
     parser.add_argument("--log-every", type=int, default=defaults.log_every, help="updates per logged window")
-    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (a 100-wide MLP gains little from more)")
+    threads_help = "torch CPU threads (a 100-wide MLP gains little from more)"
+    parser.add_argument("--threads", type=positive_int, default=1, help=threads_help)
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 

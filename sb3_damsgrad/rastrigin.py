@@ -36,7 +36,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 from tqdm.auto import tqdm
 
-from sb3_damsgrad.arguments import positive_int
+from sb3_damsgrad.arguments import non_negative_int, positive_int
 from sb3_damsgrad.presets import PRESETS, preset
 from sb3_damsgrad.variants import display_name
 
@@ -402,7 +402,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variants", nargs="+", choices=list(PRESETS), default=list(PRESETS), metavar="NAME", help="presets")
     parser.add_argument("--trials", type=positive_int, default=60, help="Optuna trials per variant")
     parser.add_argument("--steps", type=positive_int, default=3000, help="optimizer steps per trial")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the TPE sampler")
+    parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of the TPE sampler")
     parser.add_argument("--lr-range", type=float, nargs=2, default=LR_RANGE, metavar=("LOW", "HIGH"))
     parser.add_argument("--k-dof-range", type=float, nargs=2, default=K_DOF_RANGE, metavar=("LOW", "HIGH"))
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")

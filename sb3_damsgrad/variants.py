@@ -193,6 +193,15 @@ def parse_variant(name: str) -> Variant:
     return _with_beta3(key, float(match.group(2)))
 
 
+def _fixed_beta3(name: str) -> float | None:
+    """The ``beta3`` a preset has whatever its ``betas``; ``None`` for torch Adam and for the Adam presets,
+    whose ``beta3`` is their ``beta2``."""
+    if name == TORCH_ADAM:
+        return None
+    at = {Variant(name, name).hyperparameters((0.9, beta2))[0] for beta2 in (0.999, 0.99)}
+    return at.pop() if len(at) == 1 else None
+
+
 def expand_variants(
     names: Sequence[str], extra_beta3: Sequence[float] = (), bases: Sequence[str] = ("d-amsgrad", "td-amsgrad")
 ) -> list[Variant]:
@@ -206,7 +215,8 @@ def expand_variants(
     swept = [_with_beta3(base, b) for b in extra_beta3 for base in bases]
     variants: dict[tuple[str, float | None], Variant] = {}
     for variant in [*(parse_variant(name) for name in names), *swept]:
-        variants.setdefault((variant.preset, variant.hyperparameters()[0]), variant)
+        same_as_preset = variant.beta3 is None or variant.beta3 == _fixed_beta3(variant.preset)
+        variants.setdefault((variant.preset, None if same_as_preset else variant.beta3), variant)
     return list(variants.values())
 
 

@@ -107,7 +107,9 @@ def test_without_the_proposal_no_comparison(tmp_path: Path) -> None:
     assert "predicts better" not in (tmp_path / "latent.md").read_text()
 
 
-def test_report_only_rewrites_the_report_from_the_saved_runs(tiny_run: Path, tmp_path: Path) -> None:
+def test_report_only_rewrites_the_report_from_the_saved_runs(
+    tiny_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     output = tmp_path / "again"
     output.mkdir()
     for name in ("runs.csv", "curves.csv"):
@@ -116,8 +118,15 @@ def test_report_only_rewrites_the_report_from_the_saved_runs(tiny_run: Path, tmp
     for name in ("summary.csv", "probability_of_improvement.csv"):
         assert (output / name).read_text() == (tiny_run / name).read_text(), name
     assert "Paired by seed" in (output / "latent.md").read_text()
-    with pytest.raises(ValueError, match="other runs"):
-        main([*TINY, "--seeds", "0", "--output-dir", str(output), "--report-only"])
+    assert main([*TINY, "--seeds", "0", "--output-dir", str(output), "--report-only"]) == 2
+    assert "other runs" in capsys.readouterr().err
+    # the report states the settings: runs trained with others are refused, not described with these
+    assert main([*TINY, "--updates", "5000", "--output-dir", str(output), "--report-only"]) == 2
+    assert "were trained with updates=120, not 5000" in capsys.readouterr().err  # without config.json: from runs.csv
+    (output / "config.json").write_bytes((tiny_run / "config.json").read_bytes())
+    assert main([*TINY, "--lr", "0.1", "--output-dir", str(output), "--report-only"]) == 2
+    assert "were trained with lr=0.0003, not 0.1" in capsys.readouterr().err
+    assert main([*TINY, "--output-dir", str(output), "--report-only"]) == 0
 
 
 def test_paired_differences_see_what_the_independent_bootstrap_cannot() -> None:

@@ -12,7 +12,7 @@ import torch
 
 from sb3_damsgrad import nonstationary
 from sb3_damsgrad.__main__ import main
-from sb3_damsgrad.nonstationary import Config, RandomFunction, make_network, stream_seeds
+from sb3_damsgrad.nonstationary import Config, RandomFunction, check_seeds, make_network, stream_seeds
 from sb3_damsgrad.variants import Variant, expand_variants, parse_variant
 
 STEPS_PER_PHASE = 400
@@ -196,3 +196,27 @@ def test_learning_settings_damsgrad_refuses_are_usage_errors(
     assert main([*TINY, *option, "--output-dir", str(tmp_path / "out")]) == 2
     assert name in capsys.readouterr().err
     assert not (tmp_path / "out").exists()  # refused before any run trained
+
+
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [(["--seeds", "-1"], "argument --seeds: -1 must be >= 0"), (["--threads", "0"], "argument --threads: 0 must be >= 1")],
+)
+def test_negative_seeds_and_no_threads_are_usage_errors(
+    option: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main([*TINY, *option, "--output-dir", str(tmp_path / "out")])
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+    with pytest.raises(ValueError, match="negative"):
+        check_seeds([0, -1])
+
+
+def test_a_swept_beta3_merges_with_a_preset_only_where_it_is_that_preset() -> None:
+    names = lambda variants: [v.name for v in variants]  # noqa: E731
+    # d-AmsGrad's and td-AmsGrad's own beta3 is 0.99999: the sweep adds nothing new
+    named = ["td-amsgrad", "d-amsgrad(beta3=0.99999)"]
+    assert names(expand_variants(named, [0.99999])) == named
+    # the Adam presets' beta3 is their beta2, whatever --betas gives: an explicit beta3 stays its own variant
+    assert names(expand_variants(["t-adam", "t-adam(beta3=0.999)"], [])) == ["t-adam", "t-adam(beta3=0.999)"]

@@ -95,6 +95,7 @@ def test_display_name_and_markdown_table() -> None:
         (["--steps", "-1"], "argument --steps: -1 must be >= 1"),
         (["--lr-range", "5", "1"], "--lr-range 5 1 must satisfy 0 < LOW <= HIGH"),
         (["--k-dof-range", "0", "10"], "--k-dof-range 0 10 must satisfy 0 < LOW <= HIGH"),
+        (["--seed", "-1"], "argument --seed: -1 must be >= 0"),  # Optuna's sampler takes none
     ],
 )
 def test_bad_options_are_usage_errors(
