@@ -455,9 +455,13 @@ def test_cleared_or_replaced_state_and_a_changed_path_take_effect(path: str, mon
     assert called == [other] and optimizer.implementation() == other
 
 
-def test_replaced_moments_reach_the_t_momentum_reduction(path: str, chunking: str) -> None:
-    """The reduction keeps views of ``m`` and ``v`` between steps: state tensors a user replaces must
-    be the ones it reads next, as after loading the same state into a fresh optimizer."""
+@pytest.mark.parametrize(
+    "replaced", [("exp_avg",), ("exp_avg_sq",), ("max_exp_avg_sq",), ("step",), ("t_weight",), ("exp_avg", "exp_avg_sq")]
+)
+def test_replaced_moments_reach_the_t_momentum_reduction(path: str, chunking: str, replaced: tuple[str, ...]) -> None:
+    """The buckets keep the state tensors (and views of them) between steps: each state tensor a
+    user replaces, alone or with others, must be the one stepped next, as after loading the same
+    state into a fresh optimizer."""
     p = torch.zeros(12, dtype=torch.float64)
     hyperparameters = dict(lr=0.1, beta3=0.99, k_dof=1.0)
     optimizer = DAmsGrad([p], **hyperparameters, **PATHS[path])
@@ -465,8 +469,9 @@ def test_replaced_moments_reach_the_t_momentum_reduction(path: str, chunking: st
     for _ in range(3):
         p.grad = torch.randn(12, dtype=torch.float64, generator=generator)
         optimizer.step()
-    optimizer.state[p]["exp_avg"] = torch.full((12,), 5.0, dtype=torch.float64)
-    optimizer.state[p]["exp_avg_sq"] = torch.full((12,), 0.5, dtype=torch.float64)
+    values = {"exp_avg": 5.0, "exp_avg_sq": 0.5, "max_exp_avg_sq": 4.0, "step": 10.0, "t_weight": 3.0}
+    for key in replaced:
+        optimizer.state[p][key] = torch.full_like(optimizer.state[p][key], values[key])
     q = p.detach().clone()
     reference = DAmsGrad([q], **hyperparameters, **PATHS[path])
     reference.load_state_dict(copy.deepcopy(optimizer.state_dict()))  # torch's load keeps tensors it need not cast
