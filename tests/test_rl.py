@@ -198,3 +198,35 @@ def test_a_failed_run_stops_the_grid_before_the_queued_runs_train(monkeypatch: p
     with pytest.raises(RuntimeError, match="run 0 failed"):
         list(rl._local_backend([(run, tmp_path / "td3.yml") for run in runs], config, jobs=1))
     assert started == [0]
+
+
+def test_report_statistics_on_hand_made_scores() -> None:
+    """Final scores, means, IQMs, P(improvement) and the paired differences against values worked
+    out by hand, on runs that miss different seeds, a tie, and rows in no particular order."""
+    from sb3_damsgrad.rl import final_scores, score_table
+
+    td = {0: 100.0, 1: 250.0, 2: 40.0, 3: 90.0, 4: 300.0}
+    adam = {0: 100.0, 2: 60.0, 3: 80.0, 4: 200.0, 5: 20.0}  # lacks seed 1, has seed 5
+    rows = [(v, s, t, r) for v, finals in (("td-amsgrad", td), ("t-adam", adam)) for s, f in finals.items()
+            for t, r in ((1000, -1.0), (2000, f))]  # fmt: skip
+    curves = pd.DataFrame(rows, columns=["variant", "seed", "timesteps", "return"]).assign(algo="sac", env="Env-v0")
+    finals = final_scores(curves.sample(frac=1.0, random_state=0))  # the last evaluation, whatever the rows' order
+    by_run = finals.set_index(["variant", "seed"])["return"].to_dict()
+    assert by_run == {**{("td-amsgrad", s): f for s, f in td.items()}, **{("t-adam", s): f for s, f in adam.items()}}
+
+    infos = [{"algo": "sac", "env": "Env-v0", "variant": v, "beta3": b, "optimizer_updates": 10}
+             for v, b in (("td-amsgrad", 0.99999), ("t-adam", 0.999))]  # fmt: skip
+    scores = score_table(finals, infos, reps=200).set_index("variant")
+    assert scores.loc["td-amsgrad", "mean"] == pytest.approx(156.0)
+    assert scores.loc["td-amsgrad", "iqm"] == pytest.approx((90 + 100 + 250) / 3)  # the middle three of five
+    assert scores.loc["t-adam", "iqm"] == pytest.approx((60 + 80 + 100) / 3)
+    assert scores.loc["t-adam", "1/(1-beta3)"] == pytest.approx(1000)
+
+    table = improvement_table(finals, reps=200)
+    row = table.iloc[0]
+    # of the 25 (td, t-adam) pairs td is higher in 17 and ties in 1 (100 = 100), which counts half
+    assert row["comparison"] == "td-amsgrad > t-adam" and row["probability"] == pytest.approx(17.5 / 25)
+    # seeds both have: 0, 2, 3, 4, with differences 0, -20, 10, 100; higher (strictly) on 3 and 4
+    assert row["paired_difference"] == pytest.approx(22.5) and row["higher_on_seeds"] == "2/4"
+    assert row["difference_ci_low"] < 22.5 < row["difference_ci_high"]
+    pd.testing.assert_frame_equal(improvement_table(finals.sample(frac=1.0, random_state=1), reps=200), table)
