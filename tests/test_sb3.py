@@ -146,6 +146,18 @@ def test_rates_of_an_optimizer_swapped_by_a_callback_listed_after_the_rate_callb
     assert rows["damsgrad/ent_coef_replacement_rate"].notna().sum() >= 1
 
 
+def test_a_swap_to_the_class_an_optimizer_has_keeps_it_and_its_hyperparameters() -> None:
+    model = make_model("sac", optimizer_class=TdAmsGrad, optimizer_kwargs=dict(beta3=0.999))
+    callback = SwapOptimizerCallback()
+    model.learn(64, callback=callback)
+    entropy = model.ent_coef_optimizer
+    callback = SwapOptimizerCallback()
+    model.learn(32, callback=callback, reset_num_timesteps=False)
+    assert callback.swapped == [] and model.ent_coef_optimizer is entropy  # a resumed run keeps its state
+    swap_optimizer(model, "td-amsgrad")  # the same class: the loaded beta3 stays
+    assert model.actor.optimizer.param_groups[0]["beta3"] == 0.999
+
+
 def test_learning_rate_schedule_still_drives_lr() -> None:
     model = PPO("MlpPolicy", "Pendulum-v1", n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu",
                 learning_rate=lambda remaining: 1e-3 * remaining, policy_kwargs=dict(optimizer_class=TdAmsGrad))  # fmt: skip
@@ -156,7 +168,8 @@ def test_learning_rate_schedule_still_drives_lr() -> None:
 
 
 def test_callback_keys_land_in_csv_with_rates_in_unit_interval(tmp_path: Path) -> None:
-    model = make_model("sac", optimizer_class=TdAmsGrad, optimizer_kwargs=dict(beta3=0.99))
+    # beta3 above beta2: v_max >= v, with replacements that are neither all nor none
+    model = make_model("sac", optimizer_class=TdAmsGrad, optimizer_kwargs=dict(beta3=0.9999))
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(256, log_interval=1, callback=[SwapOptimizerCallback(), VmaxReplacementCallback(log_freq=40, per_layer=True)])
     table = pd.read_csv(tmp_path / "progress.csv")
@@ -166,9 +179,49 @@ def test_callback_keys_land_in_csv_with_rates_in_unit_interval(tmp_path: Path) -
     assert any("/actor/" in c for c in columns)  # per layer
     values = table[columns].to_numpy().ravel()
     values = values[~pd.isna(values)]
-    assert len(values) > 0 and ((values >= 0) & (values <= 1)).all()
+    assert len(values) > 0 and ((values >= 0) & (values <= 1)).all() and (values < 1).any()
     ratios = table["damsgrad/critic_vmax_over_v"].dropna()
-    assert len(ratios) and (ratios >= 1.0).all()
+    assert len(ratios) and (ratios >= 1.0).all() and (ratios > 1.0).any()
+
+
+def test_records_land_every_log_freq_steps_and_tracking_starts_fresh() -> None:
+    at: list[int] = []
+
+    class Spy(VmaxReplacementCallback):
+        def record(self) -> None:
+            at.append(self.num_timesteps)
+            super().record()
+
+    model = make_model("sac", optimizer_class=TdAmsGrad)
+    model.actor.optimizer.track_replacements = True
+    model.learn(64)  # counts that belong to no run of the callback
+    callback = Spy(log_freq=32)
+    callback.init_callback(model)
+    callback.on_training_start(locals(), globals())
+    for label, optimizer in callback.optimizers.items():
+        assert optimizer.track_replacements and optimizer.track_every == callback.track_every == 10, label
+        assert all(c.total == 0 for c in optimizer.replacement_counts(reset=False)), label
+    model.learn(100, callback=Spy(log_freq=32), reset_num_timesteps=False)
+    # every log_freq steps, then at training end (SAC collects train_freq = 8 steps at a time)
+    assert at == [64 + 32, 64 + 64, 64 + 96, model.num_timesteps] and model.num_timesteps == 168
+
+
+def test_second_momentum_diagnostics_against_the_state() -> None:
+    from sb3_damsgrad.callbacks import second_momentum_diagnostics
+
+    p = torch.zeros(3, dtype=torch.float64)
+    optimizer = DAmsGrad([p], lr=0.01, betas=(0.9, 0.99), beta3=0.999, k_dof=math.inf)
+    assert all(math.isnan(value) for value in second_momentum_diagnostics(optimizer).values())
+    for grad in ([3.0, -1.0, 0.5], [0.1, 0.2, -0.1], [0.0, 0.1, 0.1]):  # shrinking: v_max stays above v
+        p.grad = torch.tensor(grad, dtype=torch.float64)
+        optimizer.step()
+    state = optimizer.state[p]
+    m, v, v_max, t = state["exp_avg"], state["exp_avg_sq"], state["max_exp_avg_sq"], float(state["step"])
+    update = 0.01 / (1 - 0.9**t) * m.abs() / ((v_max / (1 - 0.99**t)).sqrt() + 1e-8)
+    diagnostics = second_momentum_diagnostics(optimizer)
+    assert diagnostics["vmax_over_v"] == pytest.approx(float(v_max.sum() / v.sum()), rel=1e-12)
+    assert diagnostics["vmax_over_v"] > 1.0
+    assert diagnostics["mean_update"] == pytest.approx(float(update.mean()), rel=1e-12)
 
 
 def test_swap_an_adam_agent_keeps_its_moments(tmp_path: Path) -> None:
@@ -246,6 +299,16 @@ def test_records_between_two_dumps_are_merged(tmp_path: Path, monkeypatch: pytes
     """SB3's logger keeps one value per key until it dumps: with log_freq far below the dump interval
     the dumped rate covers every window since the previous dump, not only the last one."""
     windows = count_windows(monkeypatch)
+    layer_windows: list[list[tuple[int, int, int]]] = []
+    counted = DAmsGrad.replacement_counts
+
+    def per_layer(self: DAmsGrad, reset: bool = True) -> Any:
+        counts = counted(self, reset)
+        if reset and sum(c.total for c in counts):
+            layer_windows.append([(id(c.param), c.replaced, c.total) for c in counts])
+        return counts
+
+    monkeypatch.setattr(DAmsGrad, "replacement_counts", per_layer)
     model = make_model("sac", optimizer_class=TdAmsGrad)
     model.set_logger(configure(str(tmp_path), ["csv"]))
     model.learn(256, log_interval=1000, callback=VmaxReplacementCallback(log_freq=32, track_every=1, per_layer=True))
@@ -255,6 +318,17 @@ def test_records_between_two_dumps_are_merged(tmp_path: Path, monkeypatch: pytes
     merged = [sum(r for r, _ in windows[i::2]) / sum(t for _, t in windows[i::2]) for i in (0, 1)]
     assert (actor, critic) == pytest.approx(merged, rel=1e-12)
     assert table.filter(like="damsgrad/actor/").notna().all(axis=None)
+    # each layer's rate is merged over the same windows
+    names = {id(p): name for name, p in model.policy.named_parameters()}
+    compared = 0
+    for label, optimizer_windows in (("actor", layer_windows[0::2]), ("critic", layer_windows[1::2])):
+        for param_id, name in names.items():
+            counted = [(r, t) for window in optimizer_windows for i, r, t in window if i == param_id]
+            if counted:
+                expected = sum(r for r, _ in counted) / sum(t for _, t in counted)
+                assert table[f"damsgrad/{label}/{name}_replacement_rate"].item() == pytest.approx(expected, rel=1e-12)
+                compared += 1
+    assert compared == len(list(model.actor.parameters())) + len(list(model.critic.parameters()))
 
 
 def test_per_layer_rates_keep_out_of_the_stdout_table(tmp_path: Path) -> None:
