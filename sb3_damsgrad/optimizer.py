@@ -182,7 +182,8 @@ def _scalar(value: float, device: torch.device) -> float | Tensor:
     """A scalar operand for ``torch._foreach_*`` ops.
 
     CPU foreach ops loop over the tensors and wrap a Python number once per tensor; a 0-dim float64
-    tensor is wrapped once, and gives the same result in every floating dtype.
+    tensor is wrapped once. In float32 and float64 both give the same result; a half-precision
+    tensor's foreach op rounds a Python number to its own dtype first, a tensor scalar it does not.
     """
     return torch.tensor(value, dtype=torch.float64) if device.type == "cpu" else value
 
@@ -416,7 +417,10 @@ def _multi_tensor_damsgrad(
     torch._foreach_addcmul_(bucket.exp_avg_sqs, grads, grads, 1 - beta2)
     del grads
     if beta3 != 1.0:
-        torch._foreach_mul_(bucket.max_exp_avg_sqs, _scalar(beta3, params[0].device))
+        # v_max decays by the number v decays by above (torch's Adam gives beta2 as a Python number),
+        # which half precision rounds: so beta3 = beta2 keeps v_max = v, Adam, in every dtype
+        half = params[0].dtype in (torch.float16, torch.bfloat16)
+        torch._foreach_mul_(bucket.max_exp_avg_sqs, beta3 if half else _scalar(beta3, params[0].device))
     torch._foreach_maximum_(bucket.max_exp_avg_sqs, bucket.exp_avg_sqs)
     if track:
         _count_replacements(bucket.counters, bucket.exp_avg_sqs, bucket.max_exp_avg_sqs)

@@ -77,12 +77,15 @@ def test_matches_reference_equations(path: str, k_dof: float, weight_decay: floa
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bfloat16])
-@pytest.mark.parametrize(("beta3", "amsgrad"), [(0.999, False), (0.3, False), (0.0, False), (1.0, True)])
-def test_boundaries_reproduce_torch_adam(path: str, dtype: torch.dtype, beta3: float, amsgrad: bool) -> None:
+@pytest.mark.parametrize(("beta3", "amsgrad"), [("beta2", False), (0.3, False), (0.0, False), (1.0, True)])
+def test_boundaries_reproduce_torch_adam(path: str, dtype: torch.dtype, beta3: float | str, amsgrad: bool) -> None:
     """beta3 <= beta2 is Adam, beta3 = 1 is AMSGrad: the same numbers as torch on the same path."""
     ours = [torch.randn(s, dtype=dtype) for s in SHAPES]
     theirs = [p.clone() for p in ours]
-    kwargs = dict(lr=1e-2, betas=(0.9, 0.999), eps=1e-8, weight_decay=0.01)
+    # bfloat16 rounds 0.999 * v back to v, so v would never fall and Adam could not differ from AMSGrad
+    beta2 = 0.99 if dtype == torch.bfloat16 else 0.999
+    beta3 = beta2 if beta3 == "beta2" else beta3
+    kwargs = dict(lr=1e-2, betas=(0.9, beta2), eps=1e-8, weight_decay=0.01)
     optimizer = DAmsGrad(ours, beta3=beta3, **kwargs, **PATHS[path], track_replacements=True)
     adam = torch.optim.Adam(theirs, amsgrad=amsgrad, **kwargs, **TORCH_PATHS[path])
     for grads in gradient_stream(SHAPES, 60, seed=2):
@@ -101,6 +104,8 @@ def test_boundaries_reproduce_torch_adam(path: str, dtype: torch.dtype, beta3: f
         torch.testing.assert_close(state["max_exp_avg_sq"], expected_max, **tolerance)
     if not amsgrad:  # at the Adam end v_t always replaces v_max
         assert optimizer.replacement_rate() == 1.0
+    else:  # v fell below its maximum somewhere: the boundary was put to the test
+        assert any(bool((optimizer.state[p]["max_exp_avg_sq"] > optimizer.state[p]["exp_avg_sq"]).any()) for p in ours)
 
 
 def first_replacement_step(V: float, g2: float, beta2: float, beta3: float, horizon: int) -> int | None:
