@@ -274,6 +274,19 @@ def test_bad_hyperparameters_raise_value_error_naming_them(kwargs: dict, name: s
         )
 
 
+@pytest.mark.parametrize(
+    "kwargs", [dict(eps=0.0), dict(lr=0.0), dict(weight_decay=0.0), dict(beta3=0.0), dict(beta3=1.0), dict(betas=(0.0, 0.0))]
+)
+def test_the_ends_of_each_range_are_accepted(path: str, kwargs: dict) -> None:
+    """The checks are those of torch's Adam (eps, lr, weight_decay >= 0, betas in [0, 1)) plus beta3
+    in [0, 1]: their ends train, as with torch."""
+    p = torch.ones(3, requires_grad=True)
+    optimizer = DAmsGrad([p], **{"lr": 0.1, **kwargs}, **PATHS[path])
+    p.grad = torch.tensor([1.0, -2.0, 0.5])
+    optimizer.step()
+    assert torch.isfinite(p).all()
+
+
 def test_sparse_gradient_fails_before_anything_changes(path: str) -> None:
     dense, sparse = torch.ones(3, requires_grad=True), torch.ones(4, requires_grad=True)
     optimizer = DAmsGrad([dict(params=[dense]), dict(params=[sparse])], lr=0.1, **PATHS[path])
