@@ -344,7 +344,9 @@ def plot_curves(curves: pd.DataFrame, variants: Sequence[Variant], config: Confi
     figure = Figure(figsize=(7.0 * len(columns), 8.0), layout="constrained")
     axes = figure.subplots(2, len(columns), squeeze=False, sharex=True)
     # smallest rate a window can show: one element of one update
-    n_elements = sum(p.numel() for p in make_network(config.input_dim, config.hidden, config.layers).parameters())
+    with torch.device("meta"):  # only its shapes: no memory, and no draw from the caller's RNG
+        network = make_network(config.input_dim, config.hidden, config.layers)
+    n_elements = sum(p.numel() for p in network.parameters())
     resolution = 1.0 / (n_elements * config.log_every)
     # the first windows after a jump reach 1e3 and would flatten the rest: they run off the top
     settled = (curves["step"] - 1) % config.steps_per_phase >= config.steps_per_phase // 10

@@ -220,3 +220,12 @@ def test_a_swept_beta3_merges_with_a_preset_only_where_it_is_that_preset() -> No
     assert names(expand_variants(named, [0.99999])) == named
     # the Adam presets' beta3 is their beta2, whatever --betas gives: an explicit beta3 stays its own variant
     assert names(expand_variants(["t-adam", "t-adam(beta3=0.999)"], [])) == ["t-adam", "t-adam(beta3=0.999)"]
+
+
+def test_the_figure_leaves_the_callers_rng_alone(tiny_run: Path, tmp_path: Path) -> None:
+    curves = pd.read_csv(tiny_run / "curves.csv")
+    config = Config(scales=SCALES, steps_per_phase=STEPS_PER_PHASE, log_every=LOG_EVERY, hidden=32, layers=2, batch_size=32)
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    nonstationary.plot_curves(curves, [parse_variant(name) for name in VARIANTS], config, tmp_path / "figure.png")
+    assert torch.equal(torch.get_rng_state(), before) and (tmp_path / "figure.png").stat().st_size > 0
