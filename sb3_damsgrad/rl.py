@@ -18,6 +18,7 @@ td-AmsGrad improves on each other variant; CSV, markdown and PNG.
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 import math
 import os
@@ -41,7 +42,7 @@ from sb3_damsgrad.arguments import positive_int, zoo_hyperparameter
 from sb3_damsgrad.variants import TORCH_ADAM, Variant, beta3_argument, expand_variants, variant_argument
 from sb3_damsgrad.zoo import ENVS, damsgrad_hyperparams
 
-__all__ = ["Run", "RunConfig", "add_arguments", "check_resumable", "main", "plan", "report", "run_all"]
+__all__ = ["Run", "RunConfig", "add_arguments", "check_resumable", "main", "plan", "report", "run_all", "saved_results"]
 
 DEFAULT_VARIANTS = ("t-adam", "t-amsgrad", "td-amsgrad", TORCH_ADAM)
 PROPOSAL = "td-amsgrad"
@@ -119,14 +120,54 @@ def write_hyperparams(run: Run, config: RunConfig) -> Path:
     return path
 
 
+def saved_results(runs: Sequence[Run], config: RunConfig) -> tuple[list[dict[str, Any]], pd.DataFrame, pd.DataFrame]:
+    """``runs.csv``, ``curves.csv`` and ``replacement_rates.csv`` of an earlier report, refused unless
+    they hold exactly these runs, trained with these settings (the report states them).
+
+    :param runs: the runs of the grid
+    :param config: the benchmark's configuration
+    :return: the runs' ``run.json`` contents, the evaluation returns and the replacement rates
+    :raises ValueError: naming what differs
+    """
+    out = config.output_dir
+    table = pd.read_csv(out / "runs.csv")
+    wanted = sorted((run.algo, run.env, run.variant.name, run.seed) for run in runs)
+    saved = sorted(zip(table["algo"], table["env"], table["variant"], table["seed"].astype(int)))
+    if saved != wanted:
+        raise ValueError(f"{out / 'runs.csv'} holds other runs than the {len(runs)} of these options")
+    records = table.to_dict("records")
+    infos = [{k: v for k, v in row.items() if not (isinstance(v, float) and math.isnan(v))} for row in records]
+    wanted_settings = _settings(config)
+    for info in infos:
+        for key, value in recorded_settings(info).items():
+            if value != wanted_settings[key]:
+                raise ValueError(f"the runs in {out / 'runs.csv'} were trained with {key}={value}, not {wanted_settings[key]}")
+    # round_trip: pandas' default parser can miss a float's last bit, and the CSVs written again would move
+    curves, rates = (pd.read_csv(out / name, float_precision="round_trip") for name in ("curves.csv", "replacement_rates.csv"))
+    return infos, curves, rates
+
+
+def _settings(config: RunConfig) -> dict[str, Any]:
+    """The settings :func:`recorded_settings` reads back, as ``config`` gives them."""
+    return {
+        "steps": config.steps,
+        "eval_freq": config.eval_freq,
+        "eval_episodes": config.eval_episodes,
+        "overrides": config.overrides,
+    }
+
+
 def recorded_settings(info: dict[str, Any]) -> dict[str, Any]:
     """The settings a finished run was trained with, read back from the command line in its ``run.json``.
 
     :param info: the content of ``run.json``
     :return: ``steps``, ``eval_freq``, ``eval_episodes`` and ``overrides``, as in :class:`RunConfig`
     """
-    # runs written before "args" was kept have only the command, whose overrides had no spaces
-    tokens = [str(token) for token in info["args"]] if "args" in info else str(info["command"]).split()
+    # runs written before "args" was kept have only the command, whose overrides had no spaces;
+    # runs.csv holds the list as its repr
+    args = info.get("args")
+    args = ast.literal_eval(args) if isinstance(args, str) else args
+    tokens = [str(token) for token in args] if args is not None else str(info["command"]).split()
     after = {flag: tokens[tokens.index(flag) + 1] for flag in ("-n", "--eval-freq", "--eval-episodes")}
     # --hyperparams comes last (see command)
     overrides = tuple(tokens[tokens.index("--hyperparams") + 1 :]) if "--hyperparams" in tokens else ()
@@ -148,8 +189,7 @@ def check_resumable(runs: Sequence[Run], config: RunConfig) -> None:
     :param config: the benchmark's configuration
     :raises ValueError: naming the first setting that differs
     """
-    wanted: dict[str, Any] = {"steps": config.steps, "eval_freq": config.eval_freq, "eval_episodes": config.eval_episodes}
-    wanted["overrides"] = config.overrides
+    wanted = _settings(config)
     hint = f"give another --output-dir, or delete {config.output_dir}'s runs/ and hyperparams/"
     for run in runs:
         if run.done(config):
@@ -622,7 +662,12 @@ def _cell(value: Any) -> str:
 
 
 def report(
-    runs: Sequence[Run], config: RunConfig, infos: Sequence[dict[str, Any]], reps: int = 2000, command_line: str = ""
+    runs: Sequence[Run],
+    config: RunConfig,
+    infos: Sequence[dict[str, Any]],
+    reps: int = 2000,
+    command_line: str = "",
+    results: tuple[pd.DataFrame, pd.DataFrame] | None = None,
 ) -> str:
     """Write curves, tables and the figure into ``config.output_dir``; return the markdown report.
 
@@ -631,10 +676,11 @@ def report(
     :param infos: the ``run.json`` contents
     :param reps: bootstrap replications
     :param command_line: the command that produced the results, quoted in the report
+    :param results: the evaluation returns and replacement rates (see :func:`saved_results`);
+        default: read from the runs' logs
     """
     out = config.output_dir
-    curves = load_curves(config, runs)
-    rates = load_replacement_rates(config, runs)
+    curves, rates = results if results is not None else (load_curves(config, runs), load_replacement_rates(config, runs))
     curves.to_csv(out / "curves.csv", index=False)
     rates.to_csv(out / "replacement_rates.csv", index=False)
     pd.DataFrame(infos).drop(columns=["skipped"], errors="ignore").to_csv(out / "runs.csv", index=False)
@@ -691,6 +737,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scheduler", default=None, help="dask scheduler address (default: a local cluster)")
     parser.add_argument("--bootstrap-reps", type=positive_int, default=2000, help="bootstrap replications of the CIs")
     parser.add_argument("--output-dir", type=Path, default=Path("docs/results/rl"), help="output folder")
+    parser.add_argument(
+        "--report-only",
+        action="store_true",
+        help="train nothing: write the tables, figure and report again from runs.csv, curves.csv and replacement_rates.csv",
+    )
 
 
 def command_line(args: argparse.Namespace) -> str:
@@ -700,7 +751,7 @@ def command_line(args: argparse.Namespace) -> str:
     """
     parts = ["sb3-damsgrad", "rl"]
     for key, value in vars(args).items():
-        if key in ("run", "command") or value is None or value == []:
+        if key in ("run", "command", "report_only") or value is None or value == []:
             continue
         values = value if isinstance(value, list) else [value]
         parts += [f"--{key.replace('_', '-')}", *(shlex.quote(str(v)) for v in values)]
@@ -728,13 +779,17 @@ def main(args: argparse.Namespace) -> int:
         for algo, env, variant in sorted({(run.algo, run.env, run.variant) for run in runs}, key=str):
             damsgrad_hyperparams(algo, env, variant.preset, config.log_freq, beta3=variant.beta3)
         check_resumable(runs, config)
-    except ValueError as error:
+        saved = saved_results(runs, config) if args.report_only else None
+    except (ValueError, FileNotFoundError) as error:
         print(f"sb3-damsgrad rl: error: {error}", file=sys.stderr)
         return 2
-    config.output_dir.mkdir(parents=True, exist_ok=True)
-    backend = _dask_backend(args.scheduler) if args.backend == "dask" else None
     start = time.perf_counter()
-    infos = run_all(runs, config, jobs=args.jobs, backend=backend)
-    print(report(runs, config, infos, reps=args.bootstrap_reps, command_line=command_line(args)))
+    if saved is not None:
+        infos, results = saved[0], saved[1:]
+    else:
+        config.output_dir.mkdir(parents=True, exist_ok=True)
+        backend = _dask_backend(args.scheduler) if args.backend == "dask" else None
+        infos, results = run_all(runs, config, jobs=args.jobs, backend=backend), None
+    print(report(runs, config, infos, reps=args.bootstrap_reps, command_line=command_line(args), results=results))
     print(f"wall time {time.perf_counter() - start:.0f} s; results in {config.output_dir}")
     return 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shlex
+import shutil
 from pathlib import Path
 
 import pandas as pd
@@ -60,6 +61,19 @@ def test_rl_runs_reports_and_resumes(tmp_path: Path) -> None:
     info = json.loads(run_json.read_text())
     assert "-m rl_zoo3.train" in info["command"] and info["wall_time_s"] > 0
     assert shlex.split(info["command"]) == info["args"]  # the command line, quoted as a shell takes it
+
+    # the runs' logs are not committed: --report-only writes the same report from the CSVs alone
+    written = ("report.md", "scores.csv", "probability_of_improvement.csv", "final_scores.csv", "curves.csv",
+               "replacement_rates.csv", "runs.csv", "curves.png")  # fmt: skip
+    before = {name: (out / name).read_bytes() for name in written}
+    shutil.rmtree(out / "runs")
+    assert main(["rl", *args, "--report-only"]) == 0
+    for name in written:
+        assert (out / name).read_bytes() == before[name], name
+    other_steps = [*args]
+    other_steps[other_steps.index("--steps") + 1] = "400"
+    assert main(["rl", *other_steps, "--report-only"]) == 2  # the report would state settings the runs lacked
+    assert main(["rl", *args, "--seeds", "2", "--report-only"]) == 2  # runs the CSVs do not hold
 
 
 @pytest.mark.parametrize(
