@@ -425,11 +425,21 @@ def interval_estimates(score_dict: dict[str, Any], func: Callable[..., np.ndarra
     from rliable import library as rly
 
     # rliable 1.2 draws its resampling indices from numpy's global RNG and leaves ``random_state``
-    # unused there: seeding the global one (and restoring it after) is what makes the CIs reproducible
+    # unused there: seeding the global one (and restoring it after) is what makes the CIs reproducible.
+    # Each entry is resampled from the seed itself, so that its CI depends neither on the other
+    # entries nor on their order (one stream through all of them would).
     global_state = np.random.get_state()
-    np.random.seed(seed)
+    points: dict[str, Any] = {}
+    intervals: dict[str, Any] = {}
     try:
-        return rly.get_interval_estimates(score_dict, func, reps=reps, random_state=np.random.RandomState(seed))
+        for name, scores in score_dict.items():
+            np.random.seed(seed)
+            point, interval = rly.get_interval_estimates(
+                {name: scores}, func, reps=reps, random_state=np.random.RandomState(seed)
+            )
+            points.update(point)
+            intervals.update(interval)
+        return points, intervals
     finally:
         np.random.set_state(global_state)
 

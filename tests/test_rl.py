@@ -131,6 +131,12 @@ def test_bootstrap_cis_are_reproducible_and_leave_numpy_alone() -> None:
     for name in scores:
         np.testing.assert_array_equal(first[name], second[name])
     assert any(not np.array_equal(first[name], other[name]) for name in scores)
+    # an entry's CI does not depend on the other entries or their order
+    alone = interval_estimates({"c": scores["c"]}, mean, 200, seed=0)[1]
+    reordered = interval_estimates(dict(reversed(list(scores.items()))), mean, 200, seed=0)[1]
+    for name in scores:
+        np.testing.assert_array_equal(reordered[name], first[name])
+    np.testing.assert_array_equal(alone["c"], first["c"])
     by_seed = {name: pd.Series(values.ravel()) for name, values in scores.items()}
     assert improvements(by_seed, "a", 200, seed=0) == improvements(by_seed, "a", 200, seed=0)
     # the caller's global RNG state is as it was
