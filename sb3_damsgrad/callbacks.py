@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any
 
 import torch
@@ -92,6 +93,13 @@ class VmaxReplacementCallback(BaseCallback):
             # callback looked; no optimizer has stepped before the first environment step
             self._looked_again = True
             self._find_optimizers()
+            if not self.optimizers:
+                found = {name: type(opt).__name__ for name, opt in agent_optimizers(self.model).items()}
+                warnings.warn(
+                    f"VmaxReplacementCallback: this {type(self.model).__name__} has no DAmsGrad ({found}), so it "
+                    "records nothing; rl_zoo3 -i continues a loaded agent with the optimizer it was saved with",
+                    stacklevel=2,
+                )
         if self.num_timesteps - self._last_record >= self.log_freq:
             self.record()
         return True

@@ -206,6 +206,12 @@ def test_records_land_every_log_freq_steps_and_tracking_starts_fresh() -> None:
     assert at == [64 + 32, 64 + 64, 64 + 96, model.num_timesteps] and model.num_timesteps == 168
 
 
+def test_the_rate_callback_warns_when_the_agent_has_no_damsgrad() -> None:
+    model = make_model("ppo")  # e.g. an Adam agent that rl_zoo3 -i continued with a td-AmsGrad YAML
+    with pytest.warns(UserWarning, match=r"no DAmsGrad \({'policy.optimizer': 'Adam'}\)"):
+        model.learn(64, callback=VmaxReplacementCallback(log_freq=32))
+
+
 def test_second_momentum_diagnostics_against_the_state() -> None:
     from sb3_damsgrad.callbacks import second_momentum_diagnostics
 
