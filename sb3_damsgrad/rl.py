@@ -137,24 +137,28 @@ def saved_results(runs: Sequence[Run], config: RunConfig) -> tuple[list[dict[str
         raise ValueError(f"{out / 'runs.csv'} holds other runs than the {len(runs)} of these options")
     records = table.to_dict("records")
     infos = [{k: v for k, v in row.items() if not (isinstance(v, float) and math.isnan(v))} for row in records]
-    wanted_settings = _settings(config)
     for info in infos:
-        for key, value in recorded_settings(info).items():
-            if value != wanted_settings[key]:
-                raise ValueError(f"the runs in {out / 'runs.csv'} were trained with {key}={value}, not {wanted_settings[key]}")
+        check_trained_with(info, config, f"a run in {out / 'runs.csv'}")
     # round_trip: pandas' default parser can miss a float's last bit, and the CSVs written again would move
     curves, rates = (pd.read_csv(out / name, float_precision="round_trip") for name in ("curves.csv", "replacement_rates.csv"))
     return infos, curves, rates
 
 
-def _settings(config: RunConfig) -> dict[str, Any]:
-    """The settings :func:`recorded_settings` reads back, as ``config`` gives them."""
-    return {
-        "steps": config.steps,
-        "eval_freq": config.eval_freq,
-        "eval_episodes": config.eval_episodes,
-        "overrides": config.overrides,
-    }
+def check_trained_with(info: dict[str, Any], config: RunConfig, where: str, hint: str = "") -> None:
+    """Refuse a finished run whose recorded settings (:func:`recorded_settings`) are not ``config``'s.
+
+    :param info: the run's ``run.json`` content (or its row of ``runs.csv``)
+    :param config: the benchmark's configuration
+    :param where: what the error calls the run
+    :param hint: what the error suggests doing
+    :raises ValueError: naming the first setting that differs
+    """
+    wanted: dict[str, Any] = {"steps": config.steps, "eval_freq": config.eval_freq, "eval_episodes": config.eval_episodes}
+    wanted["overrides"] = config.overrides
+    recorded = recorded_settings(info)
+    for key, value in wanted.items():
+        if recorded[key] != value:
+            raise ValueError(f"{where} was trained with {key}={recorded[key]}, not {value}{hint}")
 
 
 def recorded_settings(info: dict[str, Any]) -> dict[str, Any]:
@@ -189,14 +193,11 @@ def check_resumable(runs: Sequence[Run], config: RunConfig) -> None:
     :param config: the benchmark's configuration
     :raises ValueError: naming the first setting that differs
     """
-    wanted = _settings(config)
     hint = f"give another --output-dir, or delete {config.output_dir}'s runs/ and hyperparams/"
     for run in runs:
         if run.done(config):
-            recorded = recorded_settings(json.loads((run.folder(config) / "run.json").read_text()))
-            for key, value in wanted.items():
-                if recorded[key] != value:
-                    raise ValueError(f"{run.folder(config)} was trained with {key}={recorded[key]}, not {value}: {hint}")
+            info = json.loads((run.folder(config) / "run.json").read_text())
+            check_trained_with(info, config, str(run.folder(config)), f": {hint}")
         path = run.hyperparams_file(config)
         entry = (yaml.safe_load(path.read_text()) or {}).get(run.env) if path.exists() else None
         for callback in (entry or {}).get("callback", []):
