@@ -459,7 +459,7 @@ def _fused_damsgrad(
     bucket.host_steps = [step + 1.0 for step in bucket.host_steps]
     kernel = dict(amsgrad=True, beta2=beta2, weight_decay=weight_decay, eps=eps, maximize=False)
     everything = range(len(params))
-    if math.isinf(k_dof) or beta1 == 0.0:
+    if math.isinf(k_dof):
         _fused_adam(bucket, grads, everything, lr=lr, beta1=beta1, **kernel)
     else:
         decayed_grads = grads if weight_decay == 0 else list(torch._foreach_add(grads, params, alpha=weight_decay))
@@ -611,6 +611,11 @@ class DAmsGrad(Optimizer):
         merged = {**self.defaults, **{k: v for k, v in param_group.items() if k != "params"}}
         validate_hyperparameters(merged)
         params = param_group["params"]
+        if isinstance(params, set):  # refused as torch refuses it; list() below would hide the set
+            raise TypeError(
+                "optimizer parameters need to be organized in ordered collections, but the ordering of tensors "
+                "in sets will change between runs. Please use a list instead."
+            )
         # a generator could be read only once: torch's Optimizer takes a list too
         param_group["params"] = params = [params] if isinstance(params, Tensor) else list(params)
         if merged["fused"]:
@@ -636,10 +641,11 @@ class DAmsGrad(Optimizer):
     def _check_group(self, index: int, group: dict[str, Any]) -> None:
         """Validate a param group's hyperparameters again if they changed since its last step (an LR
         schedule or a user may edit ``param_groups``); a tensor ``lr`` is checked when it is replaced."""
-        lr = group["lr"]
+        lr, betas = group["lr"], group["betas"]
         key = (
             id(lr) if isinstance(lr, Tensor) else lr,
-            group["betas"],
+            # a copy: a list edited in place would still equal the key it is stored in
+            tuple(betas) if isinstance(betas, list) else betas,
             group["beta3"],
             group["eps"],
             group["weight_decay"],

@@ -26,6 +26,11 @@ SAME_AS_BETA2 = "beta2"
 _POSITIONAL = ("lr", "betas", "beta3", "eps", "weight_decay", "k_dof")
 
 
+def _beta2(betas: Any) -> Any:
+    """``beta2`` of a pair ``betas``; ``None`` for anything else, which DAmsGrad refuses, naming ``betas``."""
+    return betas[1] if isinstance(betas, (tuple, list)) and len(betas) == 2 else None
+
+
 def _make_preset(name: str, summary: str, *, beta3: float | str, k_dof: float) -> type[DAmsGrad]:
     follows_beta2 = beta3 == SAME_AS_BETA2
 
@@ -38,14 +43,16 @@ def _make_preset(name: str, summary: str, *, beta3: float | str, k_dof: float) -
             kwargs[key] = value
         kwargs.setdefault("k_dof", k_dof)
         if "beta3" not in kwargs:
-            kwargs["beta3"] = kwargs.get("betas", (0.9, 0.999))[1] if follows_beta2 else beta3
+            own = _beta2(kwargs.get("betas", (0.9, 0.999))) if follows_beta2 else beta3
+            if own is not None:
+                kwargs["beta3"] = own
         DAmsGrad.__init__(self, params, **kwargs)
 
     def add_param_group(self: DAmsGrad, param_group: dict[str, Any]) -> None:
         # a group with its own betas is Adam at its own beta2
-        betas = param_group.get("betas")
-        if "beta3" not in param_group and isinstance(betas, (tuple, list)) and len(betas) == 2:
-            param_group["beta3"] = betas[1]
+        own = _beta2(param_group.get("betas"))
+        if "beta3" not in param_group and own is not None:
+            param_group["beta3"] = own
         DAmsGrad.add_param_group(self, param_group)
 
     def load_state_dict(self: DAmsGrad, state_dict: dict[str, Any]) -> None:

@@ -252,6 +252,7 @@ def test_parameters_without_grad_stay_and_closure_returns_loss(path: str) -> Non
         (dict(betas=(1.0, 0.999)), "betas"),
         (dict(betas=(0.9, -0.1)), "betas"),
         (dict(betas=(0.9,)), "betas"),
+        (dict(betas=0.9), "betas"),
         (dict(beta3=1.5), "beta3"),
         (dict(beta3=-0.1), "beta3"),
         (dict(beta3=math.nan), "beta3"),
@@ -268,6 +269,9 @@ def test_parameters_without_grad_stay_and_closure_returns_loss(path: str) -> Non
 def test_bad_hyperparameters_raise_value_error_naming_them(kwargs: dict, name: str) -> None:
     with pytest.raises(ValueError, match=name):
         DAmsGrad([torch.zeros(2, requires_grad=True)], **kwargs)
+    for cls in PRESETS.values():  # the Adam presets read beta2 from betas before DAmsGrad checks it
+        with pytest.raises(ValueError, match=name):
+            cls([torch.zeros(2, requires_grad=True)], **kwargs)
     with pytest.raises(ValueError, match=name):  # the same checks hold for a param group of its own
         DAmsGrad(
             [dict(params=[torch.zeros(1, requires_grad=True)]), dict(params=[torch.zeros(1, requires_grad=True)], **kwargs)]
@@ -723,3 +727,50 @@ def test_an_empty_parameter_keeps_a_finite_t_weight(path: str, chunking: str) ->
         empty.grad, full.grad = torch.zeros(0), torch.randn(6)
         optimizer.step()
     assert math.isfinite(optimizer.state[empty]["t_weight"].item())
+
+
+def test_a_set_of_parameters_is_refused_as_torch_refuses_it() -> None:
+    """A set's order changes between runs, and a state dict maps state to parameters by position."""
+    a, b = torch.zeros(2), torch.zeros(3)
+    with pytest.raises(TypeError, match="ordered collections"):
+        DAmsGrad([dict(params={a, b})])
+    optimizer = DAmsGrad([a])
+    with pytest.raises(TypeError, match="ordered collections"):
+        optimizer.add_param_group(dict(params={b}))
+    assert len(optimizer.param_groups) == 1
+
+
+def test_betas_edited_in_place_are_checked_again(path: str) -> None:
+    """A list ``betas`` (e.g. loaded from JSON or YAML) edited in place is a change like any other."""
+    p = torch.ones(3)
+    optimizer = DAmsGrad([p], lr=0.1, **PATHS[path])
+    optimizer.param_groups[0]["betas"] = [0.9, 0.999]
+    p.grad = torch.ones(3)
+    optimizer.step()
+    before = p.clone()
+    optimizer.param_groups[0]["betas"][1] = 1.5
+    with pytest.raises(ValueError, match=r"param group 0: .*beta"):
+        optimizer.step()
+    assert torch.equal(p, before)
+
+
+def test_beta1_edited_to_zero_and_back_follows_the_reference(path: str, chunking: str) -> None:
+    """At ``beta1 = 0`` the t-momentum still weighs ``m`` by the ``W`` of earlier steps, and ``W``
+    becomes 0; the fused path had taken ``m = g`` there and left ``W`` as it was."""
+    init = [np.random.default_rng(i).normal(size=s) for i, s in enumerate(SHAPES)]
+    params = [torch.tensor(x, dtype=torch.float64) for x in init]
+    optimizer = DAmsGrad(params, lr=1e-2, eps=1e-6, k_dof=1.0, **PATHS[path])
+    reference = ReferenceDAmsGrad(init, 1e-2, (0.9, 0.999), 0.99999, 1e-6, 0.0, 1.0)
+    for t, grads in enumerate(gradient_stream(SHAPES, 12, seed=2)):
+        if t in (4, 8):
+            reference.beta1 = 0.0 if t == 4 else 0.9
+            optimizer.param_groups[0]["betas"] = (reference.beta1, 0.999)
+        set_grads(params, grads)
+        optimizer.step()
+        reference.step(grads)
+        if t == 4:
+            assert all(optimizer.state[p]["t_weight"].item() == 0.0 for p in params)
+    for p, expected, m, W in zip(params, reference.params, reference.m, reference.W):
+        np.testing.assert_allclose(p.numpy(), expected, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(optimizer.state[p]["exp_avg"].numpy(), m, rtol=1e-9, atol=1e-14)
+        assert optimizer.state[p]["t_weight"].item() == pytest.approx(W, rel=1e-9)
