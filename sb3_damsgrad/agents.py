@@ -16,7 +16,14 @@ from stable_baselines3.common.save_util import recursive_getattr, recursive_seta
 from sb3_damsgrad.optimizer import DAmsGrad
 from sb3_damsgrad.presets import preset
 
-__all__ = ["ENTROPY_OPTIMIZER", "agent_optimizers", "optimizer_label", "resolve_optimizer", "swap_optimizer"]
+__all__ = [
+    "ENTROPY_OPTIMIZER",
+    "agent_optimizers",
+    "check_swap_kwargs",
+    "optimizer_label",
+    "resolve_optimizer",
+    "swap_optimizer",
+]
 
 #: the attribute of SAC, TQC and CrossQ that holds the hard-coded Adam of the entropy coefficient
 ENTROPY_OPTIMIZER = "ent_coef_optimizer"
@@ -61,7 +68,7 @@ def swap_optimizer(
     optimizer_class: type[torch.optim.Optimizer] | str = "td-amsgrad",
     *,
     include_entropy: bool = True,
-    only: tuple[str, ...] | None = None,
+    only: str | tuple[str, ...] | None = None,
     **optimizer_kwargs: Any,
 ) -> list[str]:
     """Continue an agent with another optimizer, keeping its moments, param groups and lr schedule.
@@ -80,11 +87,14 @@ def swap_optimizer(
         default RMSprop, whose state has no Adam moments, is refused)
     :param optimizer_class: an optimizer class or a preset name such as ``"td-amsgrad"``
     :param include_entropy: also swap ``ent_coef_optimizer`` where the agent has one
-    :param only: swap only these attributes (e.g. ``("ent_coef_optimizer",)``); default all
+    :param only: swap only these attributes (e.g. ``("ent_coef_optimizer",)``, or one as a string); default all
     :param optimizer_kwargs: hyperparameters of the new optimizer (e.g. ``beta3``, ``k_dof``);
         they win over those in the old state dict
     :return: the attribute paths of the optimizers that were swapped
     """
+    check_swap_kwargs(optimizer_kwargs)
+    if isinstance(only, str):
+        only = (only,)
     cls = resolve_optimizer(optimizer_class)
     optimizers = agent_optimizers(model)
     unknown = sorted(set(only or ()) - set(optimizers))
@@ -112,6 +122,21 @@ def swap_optimizer(
     if any(name != ENTROPY_OPTIMIZER for name in todo):
         _remember_in_policy(model, cls, optimizer_kwargs)
     return todo
+
+
+def check_swap_kwargs(optimizer_kwargs: dict[str, Any]) -> None:
+    """Refuse what an agent's optimizer may not be given: SB3 passes ``lr`` itself, from the agent's
+    ``learning_rate`` schedule, at every update and when ``Algo.load`` rebuilds the optimizer (where a
+    second ``lr`` in ``optimizer_kwargs`` fails), and ``params`` are the agent's.
+
+    :param optimizer_kwargs: hyperparameters meant for the new optimizer
+    """
+    for key in ("lr", "params"):
+        if key in optimizer_kwargs:
+            raise ValueError(
+                f"{key}={optimizer_kwargs[key]!r} cannot be given to an agent's optimizer: SB3 sets lr from the "
+                "agent's learning_rate at every update, and the params are the agent's (set learning_rate instead)"
+            )
 
 
 def _own_hyperparameters(

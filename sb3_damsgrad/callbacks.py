@@ -9,7 +9,14 @@ from typing import Any
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_damsgrad.agents import ENTROPY_OPTIMIZER, agent_optimizers, optimizer_label, resolve_optimizer, swap_optimizer
+from sb3_damsgrad.agents import (
+    ENTROPY_OPTIMIZER,
+    agent_optimizers,
+    check_swap_kwargs,
+    optimizer_label,
+    resolve_optimizer,
+    swap_optimizer,
+)
 from sb3_damsgrad.optimizer import DAmsGrad, validate_track_every
 
 __all__ = ["POLICY_OPTIMIZER", "SwapOptimizerCallback", "VmaxReplacementCallback"]
@@ -199,7 +206,7 @@ class SwapOptimizerCallback(BaseCallback):
 
     :param optimizer: preset name (``td-amsgrad``, ``t-amsgrad``, ...) or class of the new
         optimizer, or ``"policy"``
-    :param only: attribute paths to swap; default ``[ent_coef_optimizer]``
+    :param only: attribute paths to swap (or one, as a string); default ``[ent_coef_optimizer]``
     :param optimizer_kwargs: hyperparameters of the new optimizer (with ``"policy"``: they win over
         the policy's)
     :param verbose: verbosity level: 1 prints what was swapped
@@ -208,7 +215,7 @@ class SwapOptimizerCallback(BaseCallback):
     def __init__(
         self,
         optimizer: str | type[torch.optim.Optimizer] = "td-amsgrad",
-        only: list[str] | tuple[str, ...] = (ENTROPY_OPTIMIZER,),
+        only: str | list[str] | tuple[str, ...] = (ENTROPY_OPTIMIZER,),
         optimizer_kwargs: dict[str, Any] | None = None,
         verbose: int = 0,
     ) -> None:
@@ -216,8 +223,9 @@ class SwapOptimizerCallback(BaseCallback):
         self.optimizer = optimizer
         # a misspelt name fails here, not when training starts; the policy's optimizer is known only then
         self.optimizer_class = None if optimizer == POLICY_OPTIMIZER else resolve_optimizer(optimizer)
-        self.only = tuple(only)
+        self.only = (only,) if isinstance(only, str) else tuple(only)
         self.optimizer_kwargs = dict(optimizer_kwargs or {})
+        check_swap_kwargs(self.optimizer_kwargs)
         self.swapped: list[str] = []
 
     def _policy_optimizer(

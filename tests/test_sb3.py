@@ -114,6 +114,8 @@ def test_swap_callback_names_a_misspelt_optimizer_or_attribute() -> None:
     with pytest.raises(ValueError, match=r"only=\['ent_coef'\] names no optimizer of this SAC"):
         model.learn(0, callback=SwapOptimizerCallback(only=["ent_coef"]))
     model.learn(0, callback=SwapOptimizerCallback())  # the entropy optimizer's own name is fine
+    assert SwapOptimizerCallback(only=ENTROPY).only == (ENTROPY,)  # one name, as a YAML may give it
+    assert swap_optimizer(model, "td-amsgrad", only=ENTROPY) == [ENTROPY]
     with pytest.raises(ValueError, match="optimizer_class=3 is neither"):
         SwapOptimizerCallback(3)  # type: ignore[arg-type]
 
@@ -260,6 +262,10 @@ def test_swap_rejects_bad_hyperparameters_before_changing_the_agent() -> None:
         swap_optimizer(model, DAmsGrad, beta3=2.0)
     with pytest.raises(ValueError, match="name"):
         swap_optimizer(model, "rmsprop")
+    with pytest.raises(ValueError, match=r"lr=0\.001.*learning_rate"):  # SB3 would fail to load the agent
+        swap_optimizer(model, "td-amsgrad", lr=1e-3)
+    with pytest.raises(ValueError, match=r"lr=0\.001"):
+        SwapOptimizerCallback(optimizer_kwargs=dict(lr=1e-3))
     assert model.policy.optimizer is before and not math.isnan(before.param_groups[0]["lr"])
 
 
