@@ -27,6 +27,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor, as_completed
@@ -288,13 +289,28 @@ Backend = Callable[[list[tuple[Run, Path]], RunConfig, int], Iterable[dict[str, 
 
 
 def _local_backend(todo: list[tuple[Run, Path]], config: RunConfig, jobs: int) -> Iterable[dict[str, Any]]:
+    # a failed run (or a stop) ends the grid: the queued runs do not train first. The worker whose run
+    # failed says so itself, since it takes the next queued run before this thread could cancel it.
+    stop = threading.Event()
+
+    def unless_stopped(run: Run, path: Path) -> dict[str, Any] | None:
+        if stop.is_set():
+            return None
+        try:
+            return execute(run, config, path)
+        except BaseException:
+            stop.set()
+            raise
+
     with ThreadPoolExecutor(max_workers=jobs) as pool:
-        futures: list[Future[dict[str, Any]]] = [pool.submit(execute, run, config, path) for run, path in todo]
+        futures: list[Future[dict[str, Any] | None]] = [pool.submit(unless_stopped, run, path) for run, path in todo]
         try:
             for future in as_completed(futures):
-                yield future.result()
+                result = future.result()
+                if result is not None:  # None: skipped after a failure, whose error comes next
+                    yield result
         except BaseException:
-            # a failed run (or a stop) ends the grid: the queued runs do not train first
+            stop.set()
             for future in futures:
                 future.cancel()
             raise

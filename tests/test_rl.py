@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shlex
 import shutil
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -210,14 +211,19 @@ def test_a_failed_run_stops_the_grid_before_the_queued_runs_train(monkeypatch: p
 
     def execute(run: rl.Run, config: rl.RunConfig, path: Path) -> dict[str, object]:
         started.append(run.seed)
-        raise RuntimeError(f"run {run.seed} failed")
+        time.sleep(0.1 if run.seed == 0 else 0.5)  # a run fails once the grid waits on it
+        if run.seed == 0:
+            raise RuntimeError(f"run {run.seed} failed")
+        return dict(seed=run.seed)
 
     monkeypatch.setattr(rl, "execute", execute)
-    runs = rl.plan(["td3"], ["InvertedPendulumBulletEnv-v0"], [parse_variant("td-amsgrad")], [0, 1, 2, 3])
+    runs = rl.plan(["td3"], ["InvertedPendulumBulletEnv-v0"], [parse_variant("td-amsgrad")], [0, 1, 2, 3, 4])
     config = rl.RunConfig(tmp_path, steps=200, eval_freq=100)
-    with pytest.raises(RuntimeError, match="run 0 failed"):
-        list(rl._local_backend([(run, tmp_path / "td3.yml") for run in runs], config, jobs=1))
-    assert started == [0]
+    for jobs, expected in ((1, [0]), (2, [0, 1])):  # with two workers, run 1 began beside run 0
+        started.clear()
+        with pytest.raises(RuntimeError, match="run 0 failed"):
+            list(rl._local_backend([(run, tmp_path / "td3.yml") for run in runs], config, jobs=jobs))
+        assert sorted(started) == expected
 
 
 def test_report_statistics_on_hand_made_scores() -> None:
