@@ -70,13 +70,24 @@ def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
         raise ValueError(f"rl_zoo3 has no hyperparameters for algo={algo!r}; it has {', '.join(known)}")
     table = yaml.load(folder.joinpath(f"{algo}.yml").read_text(), Loader=yaml.UnsafeLoader)  # as rl_zoo3 reads it
     source = SOURCE_ENV.get(env_id, env_id)
+    if source not in table and "atari" in table and _is_atari(env_id):
+        source = "atari"  # as rl_zoo3 reads it: one entry for every Atari game
     if source not in table:
         bullet = sorted(env for env in table if "Bullet" in env)
         stand_in = f" (nor for {source}, whose values stand in for it)" if source != env_id else ""
         raise ValueError(
-            f"rl_zoo3 has no {algo} hyperparameters for env={env_id!r}{stand_in}; its PyBullet ones: {', '.join(bullet)}"
+            f"rl_zoo3 has no tuned {algo} hyperparameters for env={env_id!r}{stand_in} (its 'default' entry, tuned "
+            f"for no task, is not used); its PyBullet ones: {', '.join(bullet)}"
         )
     return dict(table[source])
+
+
+def _is_atari(env_id: str) -> bool:
+    """Whether gymnasium knows ``env_id`` as an Atari game (rl_zoo3's test; ale-py registers them)."""
+    import gymnasium
+
+    spec = gymnasium.envs.registry.get(env_id)
+    return spec is not None and "AtariEnv" in str(spec.entry_point)
 
 
 def policy_kwargs_string(zoo_policy_kwargs: str | None, variant: str, algo: str, beta3: float | None = None) -> str | None:

@@ -230,3 +230,18 @@ def test_the_torch_adam_baseline_of_a2c_is_adam() -> None:
     hyperparams = damsgrad_hyperparams("a2c", "HalfCheetahBulletEnv-v0", TORCH_ADAM)
     model = A2C("MlpPolicy", "Pendulum-v1", use_rms_prop=hyperparams["use_rms_prop"], device="cpu")
     assert type(model.policy.optimizer) is torch.optim.Adam
+
+
+def test_an_atari_game_takes_rl_zoo3s_atari_entry() -> None:
+    """As rl_zoo3 reads its YAMLs; A2C's then picks its own optimizer, which refuses the variants."""
+    import gymnasium
+
+    gymnasium.register(id="FakePongNoFrameskip-v4", entry_point="ale_py.env:AtariEnv")  # not made, only looked up
+    try:
+        assert zoo_hyperparams("ppo", "FakePongNoFrameskip-v4")["policy"] == "CnnPolicy"
+        with pytest.raises(ValueError, match="already sets optimizer_class"):
+            damsgrad_hyperparams("a2c", "FakePongNoFrameskip-v4", "td-amsgrad")
+    finally:
+        del gymnasium.envs.registry["FakePongNoFrameskip-v4"]
+    with pytest.raises(ValueError, match=r"no tuned sac hyperparameters for env='FakePongNoFrameskip-v4'.*'default'"):
+        zoo_hyperparams("sac", "FakePongNoFrameskip-v4")
