@@ -294,6 +294,12 @@ def _accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
 
 
+def _initial_t_weight(param: Tensor, beta1: float) -> Tensor:
+    """t-Adam's ``W_0 = beta1 / (1 - beta1)`` for ``param``: one scalar, kept in the accumulation
+    dtype (float32 for half precision, whose ulp near ``W`` can exceed a step's change of it)."""
+    return torch.tensor(beta1 / (1 - beta1), dtype=_accumulation_dtype(param.dtype), device=param.device)
+
+
 def _t_momentum_weights(
     bucket: _Bucket, grads: list[Tensor], *, beta1: float, eps: float, k_dof: float
 ) -> tuple[Tensor, Tensor]:
@@ -315,7 +321,7 @@ def _t_momentum_weights(
         counts = [max(n, 1) for n in bucket.numels]
         numels = bucket.numel_tensor = torch.tensor(counts, dtype=acc_dtype, device=bucket.params[0].device)
     weights = numels * (k_dof + 1.0) / (sq_dists + numels * k_dof)
-    old_totals = bucket.t_weight_stack.to(acc_dtype)
+    old_totals = bucket.t_weight_stack
     totals = old_totals + weights
     one_minus_beta_w = weights / totals
     beta_w = old_totals / totals
@@ -366,7 +372,7 @@ def _single_tensor_damsgrad(
             diff = grad.to(acc_dtype) - exp_avg
             sq_dist = diff.square_().div_(exp_avg_sq.to(acc_dtype) + eps).sum()
             w = (k_dof + 1.0) * d / (k_dof * d + sq_dist)
-            new_total = t_weight.to(acc_dtype) + w
+            new_total = t_weight + w
             exp_avg.lerp_(grad, (w / new_total).to(exp_avg.dtype))
             t_weight.copy_(new_total * beta1)
         exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
@@ -781,14 +787,16 @@ class DAmsGrad(Optimizer):
                 zeros = [torch.zeros_like(p, memory_format=torch.preserve_format) for _ in range(3)]
                 state["step"] = torch.zeros((), dtype=step_dtype)
                 state["exp_avg"], state["exp_avg_sq"], state["max_exp_avg_sq"] = zeros
-                state["t_weight"] = torch.tensor(beta1 / (1 - beta1), dtype=p.dtype, device=p.device)
+                state["t_weight"] = _initial_t_weight(p, beta1)
             if state["step"].device != step_device or state["step"].dtype != step_dtype:
                 state["step"] = state["step"].to(device=step_device, dtype=step_dtype)
             if fused:
                 for key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq"):
                     state[key] = _like(p, state[key])
         states = [self.state[p] for p in params]
-        t_weight_stack = torch.stack([s["t_weight"] for s in states])
+        # a copy made before t_weight was kept in float32 holds it in the parameter's dtype
+        acc_dtype = _accumulation_dtype(params[0].dtype)
+        t_weight_stack = torch.stack([s["t_weight"].to(acc_dtype) for s in states])
         for s, view in zip(states, t_weight_stack.unbind()):
             s["t_weight"] = view
         return _Bucket(
@@ -821,6 +829,9 @@ class DAmsGrad(Optimizer):
         for index, (saved, kept, group) in enumerate(zip(saved_groups, own, self.param_groups)):
             self._check_loadable(index, saved, kept, state_dict["state"], group["params"])
         self._drop_cache()
+        saved_t_weights = {
+            key: state["t_weight"] for key, state in state_dict["state"].items() if isinstance(state.get("t_weight"), Tensor)
+        }
         super().load_state_dict(state_dict)
         for group, saved, kept in zip(self.param_groups, saved_groups, own):
             for key, value in kept.items():
@@ -829,7 +840,7 @@ class DAmsGrad(Optimizer):
             for adam_only in _ADAM_ONLY_KEYS:
                 group.pop(adam_only, None)
             beta1 = group["betas"][0]
-            for p in group["params"]:
+            for key, p in zip(saved["params"], group["params"]):
                 state = self.state.get(p)
                 if not state:
                     continue
@@ -837,8 +848,12 @@ class DAmsGrad(Optimizer):
                     state["step"] = torch.tensor(float(state["step"]), dtype=_get_scalar_dtype())
                 if "max_exp_avg_sq" not in state:
                     state["max_exp_avg_sq"] = state["exp_avg_sq"].clone(memory_format=torch.preserve_format)
-                if "t_weight" not in state:
-                    state["t_weight"] = torch.tensor(beta1 / (1 - beta1), dtype=p.dtype, device=p.device)
+                if key in saved_t_weights:
+                    # torch's loading cast it to the parameter's dtype, which rounds a float32 weight
+                    saved_t = saved_t_weights[key]
+                    state["t_weight"] = saved_t.to(_accumulation_dtype(p.dtype), copy=True).to(p.device)
+                elif "t_weight" not in state:
+                    state["t_weight"] = _initial_t_weight(p, beta1)
 
     @staticmethod
     def _check_loadable(

@@ -152,7 +152,7 @@ def train(optimizer: torch.optim.Optimizer, params: list[torch.Tensor], grads: l
 
 
 @pytest.mark.parametrize("k_dof", [math.inf, 1.0])
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float16])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16])
 def test_save_and_resume_is_bit_exact(path: str, k_dof: float, dtype: torch.dtype, chunking: str) -> None:
     stream = gradient_stream(SHAPES, 40, seed=3)
     init = [torch.randn(s).to(dtype) for s in SHAPES]
@@ -774,3 +774,33 @@ def test_beta1_edited_to_zero_and_back_follows_the_reference(path: str, chunking
         np.testing.assert_allclose(p.numpy(), expected, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(optimizer.state[p]["exp_avg"].numpy(), m, rtol=1e-9, atol=1e-14)
         assert optimizer.state[p]["t_weight"].item() == pytest.approx(W, rel=1e-9)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_keeps_the_t_weight_in_float32(path: str, dtype: torch.dtype) -> None:
+    """``W`` is one scalar per tensor, like ``step``: in bfloat16 at ``beta1 = 0.999`` (``W`` near
+    1000, an ulp of 4) each step's change rounded away and ``W`` stayed where it began."""
+    params = [torch.zeros(s, dtype=dtype) for s in SHAPES]
+    full = [torch.zeros(s) for s in SHAPES]
+    optimizer = DAmsGrad(params, lr=1e-3, betas=(0.999, 0.999), k_dof=1.0, **PATHS[path])
+    reference = DAmsGrad(full, lr=1e-3, betas=(0.999, 0.999), k_dof=1.0, foreach=False)
+    for grads in gradient_stream(SHAPES, 30, seed=3):
+        set_grads(params, grads)
+        for q, p in zip(full, params):
+            q.grad = p.grad.float()
+        optimizer.step()
+        reference.step()
+    for p, q in zip(params, full):
+        assert optimizer.state[p]["t_weight"].dtype == torch.float32
+        assert optimizer.state[p]["t_weight"].item() != 999.0  # it moved
+        torch.testing.assert_close(optimizer.state[p]["t_weight"], reference.state[q]["t_weight"], rtol=1e-3, atol=0)
+    copy_ = DAmsGrad([torch.zeros(s, dtype=dtype) for s in SHAPES], betas=(0.999, 0.999), k_dof=1.0, **PATHS[path])
+    copy_.load_state_dict(optimizer.state_dict())  # torch casts a loaded state to the parameter's dtype
+    for p, q in zip(params, copy_.param_groups[0]["params"]):
+        assert torch.equal(copy_.state[q]["t_weight"], optimizer.state[p]["t_weight"])
+    older = optimizer.state_dict()  # as saved before: W in the parameter's dtype
+    older["state"] = {k: {**v, "t_weight": v["t_weight"].to(dtype)} for k, v in older["state"].items()}
+    copy_.load_state_dict(older)
+    for p, q in zip(params, copy_.param_groups[0]["params"]):
+        assert copy_.state[q]["t_weight"].dtype == torch.float32
+        assert copy_.state[q]["t_weight"].item() == optimizer.state[p]["t_weight"].to(dtype).item()
