@@ -29,6 +29,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
@@ -400,12 +401,16 @@ def load_replacement_rates(config: RunConfig, runs: Sequence[Run]) -> pd.DataFra
             for tag in accumulator.Tags()["scalars"]:
                 if tag.startswith("damsgrad/") and tag.endswith("_replacement_rate") and tag.count("/") == 1:
                     optimizer = tag.removeprefix("damsgrad/").removesuffix("_replacement_rate")
-                    # the callback's dump at training end can share the agent's last step: the later
-                    # one holds the final update's rate
+                    # the callback's dump at training end can share the step of the agent's (or the
+                    # evaluation's) last dump. That earlier one is kept: it holds a whole window, the
+                    # later one only the update after the last environment step (for SAC, a few
+                    # optimizer steps, often none of them counted)
                     scalars = sorted(accumulator.Scalars(tag), key=lambda scalar: scalar.wall_time)
-                    last = {scalar.step: scalar.value for scalar in scalars}
+                    first: dict[int, float] = {}
+                    for scalar in scalars:
+                        first.setdefault(scalar.step, scalar.value)
                     rows += [
-                        (run.algo, run.env, run.variant.name, run.seed, optimizer, step, rate) for step, rate in last.items()
+                        (run.algo, run.env, run.variant.name, run.seed, optimizer, step, rate) for step, rate in first.items()
                     ]
     return pd.DataFrame(rows, columns=["algo", "env", "variant", "seed", "optimizer", "timesteps", "rate"])
 
@@ -416,6 +421,23 @@ def _score_matrix(curves: pd.DataFrame) -> tuple[np.ndarray, dict[str, np.ndarra
     table = table.dropna(axis=1)
     frames = table.columns.to_numpy()
     return frames, {variant: table.loc[variant].to_numpy() for variant in table.index.get_level_values(0).unique()}
+
+
+def _without_nan_runs(curves: pd.DataFrame) -> tuple[pd.DataFrame, str]:
+    """The curves without the runs that have a NaN evaluation return, and those runs named (or "").
+
+    A NaN would blank every statistic of its variant, or drop its evaluation from every curve.
+
+    :param curves: from :func:`load_curves`
+    """
+    keys = ["algo", "env", "variant", "seed"]
+    bad = curves.loc[curves["return"].isna(), keys].drop_duplicates()
+    if bad.empty:
+        return curves, ""
+    names = ", ".join(f"{algo} {env} {variant} seed {seed}" for algo, env, variant, seed in bad.itertuples(index=False))
+    warnings.warn(f"NaN evaluation returns in {names}: these runs are left out of the scores and curves", stacklevel=2)
+    kept = curves.merge(bad, on=keys, how="left", indicator=True)
+    return kept[kept["_merge"] == "left_only"].drop(columns="_merge").reset_index(drop=True), names
 
 
 def final_scores(curves: pd.DataFrame, last: int = 1) -> pd.DataFrame:
@@ -711,6 +733,7 @@ def report(
     curves.to_csv(out / "curves.csv", index=False)
     rates.to_csv(out / "replacement_rates.csv", index=False)
     pd.DataFrame(infos).drop(columns=["skipped"], errors="ignore").to_csv(out / "runs.csv", index=False)
+    curves, left_out = _without_nan_runs(curves)
     finals = final_scores(curves)
     finals.to_csv(out / "final_scores.csv", index=False)
     scores = score_table(finals, infos, reps=reps)
@@ -719,6 +742,7 @@ def report(
     improvement.to_csv(out / "probability_of_improvement.csv", index=False)
     plot(curves, rates, out / "curves.png", reps=reps)
     wall = sum(float(i.get("wall_time_s", 0)) for i in infos)
+    left_out_note = f"Left out of the scores and curves, for NaN evaluation returns: {left_out}.\n\n" if left_out else ""
     text = (
         "# RL benchmark\n\n"
         f"Command: `{command_line}`\n\n"
@@ -726,6 +750,7 @@ def report(
         f"{len(infos)} runs of {config.steps} environment steps, evaluation every {config.eval_freq} steps "
         f"({config.eval_episodes} episodes); total training wall time {wall / 60:.1f} min.\n"
         f"rl_zoo3 overrides: {' '.join(config.overrides) or 'none'}.\n\n"
+        f"{left_out_note}"
         "## Final score (last evaluation), mean and IQM with 95% stratified-bootstrap CIs\n\n"
         f"{_markdown(scores)}\n"
         f"## Probability of improvement of {PROPOSAL}, and its return minus the other's on the same seed "

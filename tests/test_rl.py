@@ -256,3 +256,49 @@ def test_report_statistics_on_hand_made_scores() -> None:
     assert row["paired_difference"] == pytest.approx(22.5) and row["higher_on_seeds"] == "2/4"
     assert row["difference_ci_low"] < 22.5 < row["difference_ci_high"]
     pd.testing.assert_frame_equal(improvement_table(finals.sample(frac=1.0, random_state=1), reps=200), table)
+
+
+def test_rates_dumped_twice_at_one_step_keep_the_whole_window(tmp_path: Path) -> None:
+    """The callback's dump at training end may share the step of the evaluation's last dump; the
+    earlier record there holds a whole window, the later one only the update after the last step."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    from sb3_damsgrad import rl
+
+    run = rl.Run("sac", "InvertedPendulumBulletEnv-v0", parse_variant("td-amsgrad"), 0)
+    config = rl.RunConfig(tmp_path, steps=320, eval_freq=64)
+    folder = run.folder(config)
+    writer = SummaryWriter(str(folder / "tb" / "SAC_1"))
+    for wall_time, (step, rate) in enumerate([(128, 0.5), (192, 0.25), (320, 0.375), (320, 0.875)]):  # exact in float32
+        writer.add_scalar("damsgrad/critic_replacement_rate", rate, step, walltime=1000.0 + wall_time)
+    writer.add_scalar("damsgrad/critic/qf0.weight_replacement_rate", 0.1, 128, walltime=1000.0)  # per layer: left out
+    writer.close()
+    (folder / "run.json").write_text("{}")
+    rates = rl.load_replacement_rates(config, [run])
+    assert rates[["optimizer", "timesteps", "rate"]].values.tolist() == [
+        ["critic", 128, 0.5],
+        ["critic", 192, 0.25],
+        ["critic", 320, 0.375],
+    ]
+
+
+def test_a_run_with_a_nan_return_is_left_out_by_name() -> None:
+    """A NaN blanked its variant's statistics and dropped its evaluation from every variant's curve."""
+    from sb3_damsgrad import rl
+
+    rows = [
+        ("sac", "Env-v0", v, s, t, float(s + t / 1000))
+        for v in ("td-amsgrad", "t-adam")
+        for s in range(3)
+        for t in (1000, 2000)
+    ]
+    curves = pd.DataFrame(rows, columns=["algo", "env", "variant", "seed", "timesteps", "return"])
+    curves.loc[(curves["variant"] == "td-amsgrad") & (curves["seed"] == 2) & (curves["timesteps"] == 2000), "return"] = float(
+        "nan"
+    )
+    with pytest.warns(UserWarning, match="sac Env-v0 td-amsgrad seed 2"):
+        kept, names = rl._without_nan_runs(curves)
+    assert names == "sac Env-v0 td-amsgrad seed 2" and len(kept) == len(curves) - 2
+    frames, matrices = rl._score_matrix(kept)
+    assert list(frames) == [1000, 2000] and matrices["td-amsgrad"].shape == (2, 2) and matrices["t-adam"].shape == (3, 2)
+    assert rl._without_nan_runs(kept)[1] == ""
