@@ -464,8 +464,9 @@ def summary_table(runs: pd.DataFrame, variants: Sequence[Variant], reps: int = 2
     :param seed: seed of the bootstrap
     """
     rows = []
+    by_seed = runs.sort_values("seed", kind="stable")  # so that the CIs do not depend on the order of the rows
     for column, _ in METRICS:
-        scores = {name: group[column].to_numpy()[:, None] for name, group in runs.groupby("variant", sort=False)}
+        scores = {name: group[column].to_numpy()[:, None] for name, group in by_seed.groupby("variant", sort=False)}
         points, intervals = interval_estimates(scores, lambda s: np.array([np.mean(s)]), reps, seed)
         for variant in variants:
             low, high = np.asarray(intervals[variant.name]).ravel()

@@ -91,8 +91,8 @@ class Config:
     target_seed: int = 1234
 
     def __post_init__(self) -> None:
-        if not self.scales or not all(s > 0 for s in self.scales):
-            raise ValueError(f"scales={self.scales!r} must be positive and not empty")
+        if not self.scales or not all(0 < s < math.inf for s in self.scales):
+            raise ValueError(f"scales={self.scales!r} must be positive, finite and not empty")
         for name in ("steps_per_phase", "batch_size", "input_dim", "hidden", "layers", "n_features", "log_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")

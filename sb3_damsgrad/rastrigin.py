@@ -415,8 +415,10 @@ def main(args: argparse.Namespace) -> int:
     :return: the exit status
     """
     for option, (low, high) in (("--lr-range", args.lr_range), ("--k-dof-range", args.k_dof_range)):
-        if not 0 < low <= high:  # both are searched on a log scale
-            print(f"sb3-damsgrad rastrigin: error: {option} {low:g} {high:g} must satisfy 0 < LOW <= HIGH", file=sys.stderr)
+        if not 0 < low <= high < math.inf:  # both are searched on a log scale
+            print(
+                f"sb3-damsgrad rastrigin: error: {option} {low:g} {high:g} must satisfy 0 < LOW <= HIGH < inf", file=sys.stderr
+            )
             return 2
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     table = run(

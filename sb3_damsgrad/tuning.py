@@ -13,11 +13,12 @@ The search: ``1 - beta3`` log-uniform in [1e-6, 1e-2] (trial parameter ``one_min
 ``k_dof`` log-uniform in [0.1, 100] (t-Adam's momentum: the t-variants), on top of rl_zoo3's own
 space for the algorithm.
 
-Re-training a trial (``--storage S --study-name N --trial-id K``, or the best trial without
-``--trial-id``) goes through rl_zoo3's ``HYPERPARAMS_CONVERTER``, which this module wraps too: with
-``--gym-packages sb3_damsgrad.tuning`` on that command as well, the trial's ``one_minus_beta3`` and
-``k_dof`` become the same d-AmsGrad optimizer it was tuned with (without it, rl_zoo3 fails on the
-unknown ``one_minus_beta3``). rl_zoo3 ignores ``--trial-id 0``: it tests the id for truth.
+Re-training a trial (``--storage S --study-name N --trial-id K``; rl_zoo3 2.9 loads from the study
+only with ``--trial-id``, and without it trains the YAML's hyperparameters) goes through rl_zoo3's
+``HYPERPARAMS_CONVERTER``, which this module wraps too: with ``--gym-packages sb3_damsgrad.tuning``
+on that command as well, the trial's ``one_minus_beta3`` and ``k_dof`` become the same d-AmsGrad
+optimizer it was tuned with (without it, rl_zoo3 fails on the unknown ``one_minus_beta3``). rl_zoo3
+ignores ``--trial-id 0``: it tests the id for truth.
 """
 
 from __future__ import annotations

@@ -23,6 +23,7 @@ from sb3_damsgrad.latent import (
     improvement_table,
     make_dataset,
     run_all,
+    summary_table,
     train,
     windows,
 )
@@ -274,3 +275,16 @@ def test_a_learning_rate_damsgrad_refuses_is_a_usage_error(tmp_path: Path, capsy
     assert main([*TINY, "--lr", "-1", "--output-dir", str(tmp_path / "out")]) == 2
     assert "lr=-1.0" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_summary_cis_do_not_depend_on_the_order_of_the_seeds() -> None:
+    rng = np.random.default_rng(0)
+    rows = [
+        {"variant": v, "seed": s, **{c: rng.normal(1.0 + i, 0.5) for c, _ in METRICS}}
+        for i, v in enumerate(("t-adam", "td-amsgrad"))
+        for s in range(6)
+    ]
+    runs = pd.DataFrame(rows)
+    variants = [parse_variant("t-adam"), parse_variant("td-amsgrad")]
+    shuffled = runs.sample(frac=1.0, random_state=1)
+    pd.testing.assert_frame_equal(summary_table(shuffled, variants, reps=200), summary_table(runs, variants, reps=200))

@@ -150,8 +150,9 @@ def test_variant_hyperparameters() -> None:
 
 def test_config_validation() -> None:
     assert Config(scales=(1.0, 2.0), steps_per_phase=10).total_steps == 20
-    with pytest.raises(ValueError, match="scales"):
-        Config(scales=())
+    for scales in ((), (1.0, math.inf), (math.nan,), (0.0,)):
+        with pytest.raises(ValueError, match="scales"):
+            Config(scales=scales)
     with pytest.raises(ValueError, match="log_every"):
         Config(log_every=0)
 

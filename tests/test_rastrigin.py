@@ -93,8 +93,10 @@ def test_display_name_and_markdown_table() -> None:
     [
         (["--trials", "0"], "argument --trials: 0 must be >= 1"),
         (["--steps", "-1"], "argument --steps: -1 must be >= 1"),
-        (["--lr-range", "5", "1"], "--lr-range 5 1 must satisfy 0 < LOW <= HIGH"),
-        (["--k-dof-range", "0", "10"], "--k-dof-range 0 10 must satisfy 0 < LOW <= HIGH"),
+        (["--lr-range", "5", "1"], "--lr-range 5 1 must satisfy 0 < LOW <= HIGH < inf"),
+        (["--k-dof-range", "0", "10"], "--k-dof-range 0 10 must satisfy 0 < LOW <= HIGH < inf"),
+        (["--lr-range", "1", "inf"], "--lr-range 1 inf must satisfy 0 < LOW <= HIGH < inf"),
+        (["--k-dof-range", "1", "inf"], "--k-dof-range 1 inf must satisfy 0 < LOW <= HIGH < inf"),
         (["--seed", "-1"], "argument --seed: -1 must be >= 0"),  # Optuna's sampler takes none
     ],
 )
