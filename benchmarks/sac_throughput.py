@@ -1,6 +1,6 @@
 """End-to-end SB3 SAC training throughput (environment steps per second) with td-AmsGrad and its callbacks.
 
-Four contenders train SAC on ``InvertedPendulumBulletEnv-v0`` in one process, on the CPU, with one
+Five contenders train SAC on ``InvertedPendulumBulletEnv-v0`` in one process, on the CPU, with one
 torch thread and the RL Zoo's SAC hyperparameters for the PyBullet pendulums (``hyperparams/sac.yml``:
 ``net_arch=[400, 300]``, ``train_freq=8``, ``gradient_steps=8``, ``batch_size=256``, gSDE), except a
 small ``learning_starts`` so that the timed part is training:
@@ -12,7 +12,9 @@ small ``learning_starts`` so that the timed part is training:
   the configuration of the RL Zoo YAMLs (the entropy-coefficient optimizer becomes td-AmsGrad too, and
   every td-AmsGrad counts its v_max replacements);
 * ``sb3-adam+callback``: SB3's defaults plus ``VmaxReplacementCallback`` alone (its cost when there is
-  nothing to track).
+  nothing to track);
+* ``td-amsgrad+vmax-callback``: ``td-amsgrad`` plus ``VmaxReplacementCallback`` alone (the actor's and
+  critic's td-AmsGrad count their replacements, the entropy optimizer stays Adam).
 
 Every model is built once with the same seed and warmed up with one ``learn`` call (which also takes
 the random ``learning_starts`` steps). Then every round calls
@@ -46,6 +48,8 @@ The targets checked at the end (PASS / FAIL lines):
 
 * ``td-amsgrad+callback`` fps at least 0.98x ``sb3-adam`` (the issue's target);
 * the callbacks cost under 2%: ``td-amsgrad+callback`` fps at least 0.98x ``td-amsgrad``;
+* ``VmaxReplacementCallback`` alone costs under 2%: ``td-amsgrad+vmax-callback`` fps at least 0.98x
+  ``td-amsgrad``;
 
 each on the wall clock, then on CPU time.
 """
@@ -94,7 +98,7 @@ ADAM_CALLBACK = "sb3-adam+callback"
 #: td-AmsGrad with the replacement callback alone: counting changes no number of the optimizer (unlike
 #: swapping the entropy optimizer), so the ratio to ``td-amsgrad`` is the callback's own cost
 TD_VMAX_CALLBACK = "td-amsgrad+vmax-callback"
-#: the lowest acceptable fps ratio of both targets
+#: the lowest acceptable fps ratio of every target
 TARGET_RATIO = 0.98
 #: the clocks that fps are measured on: the wall clock (the targets' own) and the process's CPU time
 CLOCKS = ("wall", "cpu")
@@ -625,7 +629,6 @@ def format_table(results: Throughput, models: dict[str, SAC]) -> list[str]:
     :return: the table's lines, with a heading
     """
     names = results.contenders
-    both = TD in names and TD_CALLBACK in names
     lines = [
         f"### SAC on {ENV_ID}: environment steps per second ({results.rounds} rounds x {results.steps} steps)",
         "",
@@ -651,7 +654,8 @@ def format_table(results: Throughput, models: dict[str, SAC]) -> list[str]:
         lines.append("| " + " | ".join(cells) + " |")
     for clock in CLOCKS:
         lines += ["", f"per-round fps ratios, {clock}:", ""]
-        pairs = [(name, BASELINE) for name in names if name != BASELINE] + ([(TD_CALLBACK, TD)] if both else [])
+        pairs = [(name, BASELINE) for name in names if name != BASELINE]
+        pairs += [(name, TD) for name in (TD_CALLBACK, TD_VMAX_CALLBACK) if name in names and TD in names]
         for name, baseline in pairs:
             ratios = ", ".join(f"{r:.3f}" for r in results.ratios(name, baseline, clock))
             lines.append(f"- {name} vs {baseline}: {ratios}")

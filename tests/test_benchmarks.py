@@ -40,8 +40,9 @@ def test_sac_throughput_reports_every_contender(tmp_path: Path) -> None:
     args = ("--rounds", "1", "--steps", "16", "--warmup", "24", "--learning-starts", "8", "--output", str(output))
     run_script("sac_throughput.py", *args, cwd=tmp_path)
     report = output.read_text()
-    for contender in ("sb3-adam", "td-amsgrad", "td-amsgrad+callback", "sb3-adam+callback"):
+    for contender in ("sb3-adam", "td-amsgrad", "td-amsgrad+callback", "sb3-adam+callback", "td-amsgrad+vmax-callback"):
         assert f"| {contender} |" in report
+    assert "- td-amsgrad+vmax-callback vs td-amsgrad: " in report  # every checked target's per-round ratios
 
 
 def test_td_breakdown_prints_every_part(tmp_path: Path) -> None:
