@@ -217,7 +217,8 @@ def _weighted_mean(frame: pd.DataFrame, column: str) -> float:
 
 
 def summarize(curves: pd.DataFrame, config: Config) -> pd.DataFrame:
-    """Loss and replacement rate per variant and phase, averaged over seeds.
+    """Normalized loss (loss / scale^2, as in ``curves.csv``) and replacement rate per variant and
+    phase, averaged over seeds.
 
     ``*_end`` columns cover the last tenth of the phase (at least one window): where the phase
     ended up, rather than how it got there.
@@ -237,16 +238,15 @@ def summarize(curves: pd.DataFrame, config: Config) -> pd.DataFrame:
                 "seed": seed,
                 "phase": phase,
                 "scale": windows["scale"].iloc[0],
-                "loss": _weighted_mean(windows, "normalized_loss"),
-                "loss_end": _weighted_mean(end, "normalized_loss"),
+                "normalized_loss": _weighted_mean(windows, "normalized_loss"),
+                "normalized_loss_end": _weighted_mean(end, "normalized_loss"),
                 "rate": _weighted_mean(windows, "replacement_rate"),
                 "rate_end": _weighted_mean(end, "replacement_rate"),
             }
         )
     runs = pd.DataFrame(per_run)
-    summary = runs.groupby(["variant", "phase", "scale"], sort=False)[["loss", "loss_end", "rate", "rate_end"]].agg(
-        ["mean", "std"]
-    )
+    columns = ["normalized_loss", "normalized_loss_end", "rate", "rate_end"]
+    summary = runs.groupby(["variant", "phase", "scale"], sort=False)[columns].agg(["mean", "std"])
     summary.columns = [f"{name}_{stat}" for name, stat in summary.columns]
     return summary.reset_index()
 
@@ -275,7 +275,7 @@ def phase_table(summary: pd.DataFrame, config: Config, quantity: str) -> pd.Data
 
     :param summary: see :func:`summarize`
     :param config: the problem and schedule
-    :param quantity: ``"loss"`` or ``"rate"``
+    :param quantity: ``"normalized_loss"`` or ``"rate"``
     """
     table = {}
     for variant, rows in summary.groupby("variant", sort=False):
@@ -309,7 +309,7 @@ def report(variants: Sequence[Variant], seeds: Sequence[int], config: Config, su
         "updates after a drop of the scale, d-AmsGrad behaves like AMSGrad within this run.\n",
         markdown_table(runs_table(variants, seeds, config)),
         "## Normalized loss per phase (mean over seeds): whole phase / last tenth of the phase\n",
-        markdown_table(phase_table(summary, config, "loss")),
+        markdown_table(phase_table(summary, config, "normalized_loss")),
         "## v_max replacement rate per phase (mean over seeds): whole phase / last tenth of the phase\n",
         markdown_table(phase_table(summary, config, "rate")),
     ]

@@ -58,6 +58,10 @@ def test_writes_curves_summary_figure_and_report(tiny_run: Path) -> None:
     summary = pd.read_csv(tiny_run / "summary.csv")
     assert len(summary) == len(VARIANTS) * len(SCALES)
     assert summary["scale"].tolist() == list(SCALES) * len(VARIANTS)
+    # the phase's mean of curves.csv's normalized_loss (weighted by updates), not of its raw loss
+    adam = curves[(curves["variant"] == curves["variant"].iloc[0]) & (curves["phase"] == 1)]
+    expected = (adam["normalized_loss"] * adam["updates"]).sum() / adam["updates"].sum()
+    assert summary["normalized_loss_mean"].iloc[1] == pytest.approx(expected)
 
     assert (tiny_run / "nonstationary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     report = (tiny_run / "nonstationary.md").read_text()
