@@ -617,6 +617,14 @@ def report(
     return "\n".join(lines)
 
 
+def _log_scale_if_positive(ax: Any, values: np.ndarray, scale: str) -> None:
+    """Put ``ax`` on ``scale`` unless no plotted value is finite and positive (every run diverged),
+    where matplotlib would refuse the log scale when the figure is saved, and the report be lost."""
+    finite = values[np.isfinite(values)]
+    if (finite > 0).any():
+        ax.set_yscale(scale)
+
+
 def plot(runs: pd.DataFrame, curves: pd.DataFrame, summary: pd.DataFrame, variants: Sequence[Variant], path: Path) -> None:
     """The four errors per variant (each seed a dot, the mean with its 95% CI) above the curves.
 
@@ -644,7 +652,7 @@ def plot(runs: pd.DataFrame, curves: pd.DataFrame, summary: pd.DataFrame, varian
                         fmt="_", markersize=22, capsize=6, color="black")  # fmt: skip
         labels = [display_name(v.name).replace("(beta3=", "\nbeta3=").rstrip(")") for v in variants]
         ax.set_xticks(range(len(variants)), labels, fontsize=7, rotation=30, ha="right", rotation_mode="anchor")
-        ax.set_yscale("log")
+        _log_scale_if_positive(ax, runs[metric].to_numpy(), "log")
         ax.set_title(f"{title} error")
         ax.grid(True, axis="y", which="both", alpha=0.3)
     axes[0, 0].set_ylabel("held-out error after training\n(dots: seeds, bar: mean, 95% CI)")
@@ -656,6 +664,7 @@ def plot(runs: pd.DataFrame, curves: pd.DataFrame, summary: pd.DataFrame, varian
     )
     for column, (quantity, title) in enumerate(lower):
         ax = axes[1, column]
+        plotted = curves[quantity].to_numpy(dtype=float)
         for variant in variants:
             values = curves[curves["variant"] == variant.name].dropna(subset=[quantity]).groupby("step")[quantity].mean()
             ax.plot(values.index, values.to_numpy(), color=colors[variant.name], label=display_name(variant.name))
@@ -664,7 +673,7 @@ def plot(runs: pd.DataFrame, curves: pd.DataFrame, summary: pd.DataFrame, varian
             ax.set_yscale("symlog", linthresh=1e-4)
             ax.set_ylim(0.0, 2.0)
         else:
-            ax.set_yscale("log" if quantity != "loss" else "symlog")
+            _log_scale_if_positive(ax, plotted, "log" if quantity != "loss" else "symlog")
         ax.set_xlabel("optimizer updates")
         ax.set_title(title, fontsize=10)
         ax.grid(True, which="major", alpha=0.3)

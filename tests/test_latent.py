@@ -22,6 +22,7 @@ from sb3_damsgrad.latent import (
     evaluate,
     improvement_table,
     make_dataset,
+    plot,
     run_all,
     summary_table,
     train,
@@ -288,3 +289,32 @@ def test_summary_cis_do_not_depend_on_the_order_of_the_seeds() -> None:
     variants = [parse_variant("t-adam"), parse_variant("td-amsgrad")]
     shuffled = runs.sample(frac=1.0, random_state=1)
     pd.testing.assert_frame_equal(summary_table(shuffled, variants, reps=200), summary_table(runs, variants, reps=200))
+
+
+def test_the_figure_is_drawn_when_every_run_diverged(tmp_path: Path) -> None:
+    """NaN errors everywhere (e.g. an lr far too large): the report and figure are still written;
+    a log scale over no positive value made matplotlib refuse the figure after the whole grid."""
+    variants = [parse_variant("t-adam"), parse_variant("td-amsgrad")]
+    nan = float("nan")
+    runs = pd.DataFrame(
+        [{"variant": v.name, "seed": s, "updates": 20, **{c: nan for c, _ in METRICS}} for v in variants for s in (0, 1)]
+    )
+    curves = pd.DataFrame(
+        [
+            {
+                "variant": v.name,
+                "seed": 0,
+                "step": 10,
+                "state_Tstep": nan,
+                "latent_1step": nan,
+                "loss": nan,
+                "replacement_rate": 0.5,
+            }
+            for v in variants
+        ]
+    )
+    summary = pd.DataFrame(
+        [{"variant": v.name, "metric": c, "mean": nan, "ci_low": nan, "ci_high": nan} for v in variants for c, _ in METRICS]
+    )
+    plot(runs, curves, summary, variants, tmp_path / "latent.png")
+    assert (tmp_path / "latent.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
