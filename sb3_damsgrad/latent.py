@@ -843,7 +843,7 @@ def main(args: argparse.Namespace) -> int:
     :param args: the parsed options (see :func:`add_arguments`)
     :return: the exit status
     """
-    variants = expand_variants(args.variants, args.beta3, bases=(PROPOSAL,))
+    variants = expand_variants(args.variants, args.beta3, bases=(PROPOSAL,), betas=(args.betas[0], args.betas[1]))
     try:  # a bad option fails here, before any run starts
         config = config_from_args(args)
         check_seeds(args.seeds)

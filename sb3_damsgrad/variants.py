@@ -193,29 +193,27 @@ def parse_variant(name: str) -> Variant:
     return _with_beta3(key, float(match.group(2)))
 
 
-def _fixed_beta3(name: str) -> float | None:
-    """The ``beta3`` a preset has whatever its ``betas``; ``None`` for torch Adam and for the Adam presets,
-    whose ``beta3`` is their ``beta2``."""
-    if name == TORCH_ADAM:
-        return None
-    at = {Variant(name, name).hyperparameters((0.9, beta2))[0] for beta2 in (0.999, 0.99)}
-    return at.pop() if len(at) == 1 else None
-
-
 def expand_variants(
-    names: Sequence[str], extra_beta3: Sequence[float] = (), bases: Sequence[str] = ("d-amsgrad", "td-amsgrad")
+    names: Sequence[str],
+    extra_beta3: Sequence[float] = (),
+    bases: Sequence[str] = ("d-amsgrad", "td-amsgrad"),
+    betas: tuple[float, float] = (0.9, 0.999),
 ) -> list[Variant]:
     """The variants named, then each of ``bases`` for each extra ``beta3``, without repeats: a
-    ``beta3`` a preset already has (``td-amsgrad(beta3=0.99999)``) is that preset, trained once.
+    ``beta3`` a preset already has (``td-amsgrad(beta3=0.99999)``, or ``t-adam(beta3=0.999)`` at
+    ``beta2 = 0.999``) is that preset, trained once. Two presets that meet at a ``beta3``
+    (``td-amsgrad(beta3=0.999)`` is t-Adam there) stay two variants: a check of that boundary.
 
     :param names: variant names (see :func:`parse_variant`)
     :param extra_beta3: ``beta3`` values to add as ``BASE(beta3=...)``
     :param bases: the presets the extra ``beta3`` values apply to
+    :param betas: ``(beta1, beta2)`` of the runs, which fix ``beta3`` of the Adam presets
     """
     swept = [_with_beta3(base, b) for b in extra_beta3 for base in bases]
     variants: dict[tuple[str, float | None], Variant] = {}
     for variant in [*(parse_variant(name) for name in names), *swept]:
-        same_as_preset = variant.beta3 is None or variant.beta3 == _fixed_beta3(variant.preset)
+        own = None if variant.preset == TORCH_ADAM else Variant(variant.preset, variant.preset).hyperparameters(betas)[0]
+        same_as_preset = variant.beta3 is None or variant.beta3 == own
         variants.setdefault((variant.preset, None if same_as_preset else variant.beta3), variant)
     return list(variants.values())
 

@@ -223,8 +223,10 @@ def test_a_swept_beta3_merges_with_a_preset_only_where_it_is_that_preset() -> No
     # d-AmsGrad's and td-AmsGrad's own beta3 is 0.99999: the sweep adds nothing new
     named = ["td-amsgrad", "d-amsgrad(beta3=0.99999)"]
     assert names(expand_variants(named, [0.99999])) == named
-    # the Adam presets' beta3 is their beta2, whatever --betas gives: an explicit beta3 stays its own variant
-    assert names(expand_variants(["t-adam", "t-adam(beta3=0.999)"], [])) == ["t-adam", "t-adam(beta3=0.999)"]
+    # the Adam presets' beta3 is their beta2: an explicit beta3 is that preset only at the runs' --betas
+    assert names(expand_variants(["t-adam", "t-adam(beta3=0.999)"], [])) == ["t-adam"]
+    at_099 = expand_variants(["t-adam", "t-adam(beta3=0.999)"], [], betas=(0.9, 0.99))
+    assert names(at_099) == ["t-adam", "t-adam(beta3=0.999)"]
 
 
 def test_the_figure_leaves_the_callers_rng_alone(tiny_run: Path, tmp_path: Path) -> None:

@@ -31,6 +31,13 @@ def test_variants_parse_presets_beta3_and_torch_adam() -> None:
     assert [v.name for v in expand_variants(["td-amsgrad", "t-adam"], [0.99999, 0.999], bases=("td-amsgrad",))] == [
         "td-amsgrad", "t-adam", "td-amsgrad(beta3=0.999)",
     ]  # fmt: skip
+    # an Adam preset's own beta3 is its beta2, so it depends on the runs' betas
+    assert [v.name for v in expand_variants(["t-adam", "t-adam(beta3=0.999)", "adam(beta3=0.99)"])] == [
+        "t-adam",
+        "adam(beta3=0.99)",
+    ]
+    named = ["t-adam", "t-adam(beta3=0.999)", "adam(beta3=0.99)"]
+    assert [v.name for v in expand_variants(named, betas=(0.9, 0.99))] == ["t-adam", "t-adam(beta3=0.999)", "adam(beta3=0.99)"]
     with pytest.raises(ValueError, match="name"):
         parse_variant("sgd")
     with pytest.raises(ValueError, match="beta3"):
