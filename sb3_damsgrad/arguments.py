@@ -57,4 +57,13 @@ def zoo_hyperparameter(text: str) -> str:
         compile(value, "<hyperparams>", "eval")
     except SyntaxError:
         raise argparse.ArgumentTypeError(f"{text!r}: {value!r} is not a Python expression") from None
+    from rl_zoo3 import utils
+
+    try:
+        eval(value, vars(utils).copy())  # where rl_zoo3's StoreDict evaluates it: a bare word fails there
+    except Exception as error:  # whatever the expression raises: rl_zoo3 would raise it in every run
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: rl_zoo3 cannot evaluate {value!r} ({type(error).__name__}: {error}); quote a string, "
+            "e.g. learning_rate:'lin_7e-4'"
+        ) from None
     return text

@@ -843,9 +843,9 @@ def main(args: argparse.Namespace) -> int:
     :param args: the parsed options (see :func:`add_arguments`)
     :return: the exit status
     """
-    variants = expand_variants(args.variants, args.beta3, bases=(PROPOSAL,), betas=(args.betas[0], args.betas[1]))
     try:  # a bad option fails here, before any run starts
         config = config_from_args(args)
+        variants = expand_variants(args.variants, args.beta3, bases=(PROPOSAL,), betas=config.betas)
         check_seeds(args.seeds)
         if args.report_only:
             saved_runs(args.output_dir, variants, args.seeds, config)

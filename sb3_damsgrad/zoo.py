@@ -64,9 +64,14 @@ def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     :param algo: rl_zoo3 algorithm name, e.g. ``"sac"``
     :param env_id: environment id, e.g. ``"InvertedPendulumSwingupBulletEnv-v0"``
     """
+    from rl_zoo3.utils import ALGOS as ZOO_ALGOS
+
     folder = resources.files("rl_zoo3").joinpath("hyperparams")
-    if not folder.joinpath(f"{algo}.yml").is_file():
-        known = sorted(entry.name.removesuffix(".yml") for entry in folder.iterdir() if entry.name.endswith(".yml"))
+    if algo not in ZOO_ALGOS or not folder.joinpath(f"{algo}.yml").is_file():
+        # her.yml is a file there, but no algorithm rl_zoo3 train takes
+        known = sorted(
+            entry.name.removesuffix(".yml") for entry in folder.iterdir() if entry.name.removesuffix(".yml") in ZOO_ALGOS
+        )
         raise ValueError(f"rl_zoo3 has no hyperparameters for algo={algo!r}; it has {', '.join(known)}")
     table = yaml.load(folder.joinpath(f"{algo}.yml").read_text(), Loader=yaml.UnsafeLoader)  # as rl_zoo3 reads it
     source = SOURCE_ENV.get(env_id, env_id)
@@ -83,9 +88,16 @@ def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
 
 
 def _is_atari(env_id: str) -> bool:
-    """Whether gymnasium knows ``env_id`` as an Atari game (rl_zoo3's test; ale-py registers them)."""
+    """Whether gymnasium knows ``env_id`` as an Atari game (rl_zoo3's test), once ale-py, where it is
+    installed, has registered its games, as rl_zoo3 train does on start."""
     import gymnasium
 
+    try:
+        import ale_py  # type: ignore[import-not-found,unused-ignore]
+
+        gymnasium.register_envs(ale_py)
+    except ImportError:
+        pass
     spec = gymnasium.envs.registry.get(env_id)
     return spec is not None and "AtariEnv" in str(spec.entry_point)
 

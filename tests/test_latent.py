@@ -275,6 +275,8 @@ def test_initialization_and_batches_draw_from_different_streams(monkeypatch: pyt
 def test_a_learning_rate_damsgrad_refuses_is_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main([*TINY, "--lr", "-1", "--output-dir", str(tmp_path / "out")]) == 2
     assert "lr=-1.0" in capsys.readouterr().err
+    assert main([*TINY, "--betas", "1.5", "0.999", "--output-dir", str(tmp_path / "out")]) == 2
+    assert "betas" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
 

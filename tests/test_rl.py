@@ -163,6 +163,9 @@ def test_bootstrap_cis_are_reproducible_and_leave_numpy_alone() -> None:
         (["--jobs", "0"], "argument --jobs: 0 must be >= 1"),
         (["--hyperparams", "nocolon"], "'nocolon' is not name:value"),
         (["--hyperparams", "gamma:(0.9"], "is not a Python expression"),
+        # rl_zoo3 evaluates the value in every run, where a bare word is a NameError
+        (["--hyperparams", "learning_rate:lin_7e-4"], "rl_zoo3 cannot evaluate 'lin_7e-4' (NameError"),
+        (["--algos", "her", "--envs", "FetchReach-v1"], "no hyperparameters for algo='her'"),  # her.yml, no algo
         (["--algos", "crossq"], "crossq hyperparameters for env='InvertedPendulumBulletEnv-v0' (nor for"),
         # rl_zoo3 would replace the whole entry, and with it the variant's optimizer or its callbacks
         (["--hyperparams", "policy_kwargs:dict(net_arch=[64, 64])"], "'policy_kwargs' cannot be overridden"),
