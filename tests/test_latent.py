@@ -293,11 +293,12 @@ def test_summary_cis_do_not_depend_on_the_order_of_the_seeds() -> None:
     pd.testing.assert_frame_equal(summary_table(shuffled, variants, reps=200), summary_table(runs, variants, reps=200))
 
 
-def test_the_figure_is_drawn_when_every_run_diverged(tmp_path: Path) -> None:
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_the_figure_is_drawn_when_every_run_diverged(tmp_path: Path, value: float) -> None:
     """NaN errors everywhere (e.g. an lr far too large): the report and figure are still written;
     a log scale over no positive value made matplotlib refuse the figure after the whole grid."""
     variants = [parse_variant("t-adam"), parse_variant("td-amsgrad")]
-    nan = float("nan")
+    nan = value
     runs = pd.DataFrame(
         [{"variant": v.name, "seed": s, "updates": 20, **{c: nan for c, _ in METRICS}} for v in variants for s in (0, 1)]
     )

@@ -236,3 +236,45 @@ def test_the_figure_leaves_the_callers_rng_alone(tiny_run: Path, tmp_path: Path)
     before = torch.get_rng_state()
     nonstationary.plot_curves(curves, [parse_variant(name) for name in VARIANTS], config, tmp_path / "figure.png")
     assert torch.equal(torch.get_rng_state(), before) and (tmp_path / "figure.png").stat().st_size > 0
+
+
+def test_the_end_columns_are_of_the_normalized_loss(tiny_run: Path) -> None:
+    curves, summary = pd.read_csv(tiny_run / "curves.csv"), pd.read_csv(tiny_run / "summary.csv")
+    for _, row in summary.iterrows():
+        windows = curves[(curves["variant"] == row["variant"]) & (curves["phase"] == row["phase"])]
+        end = windows[windows["step"] > windows["step"].max() - max(LOG_EVERY, STEPS_PER_PHASE // 10)]
+        expected = (end["normalized_loss"] * end["updates"]).sum() / end["updates"].sum()
+        assert row["normalized_loss_end_mean"] == pytest.approx(expected)
+
+
+class _Stopped(Exception):
+    pass
+
+
+@pytest.mark.parametrize("module", ["nonstationary", "latent"])
+def test_the_runs_betas_decide_an_adam_presets_own_beta3(module: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    import importlib
+
+    experiment = importlib.import_module(f"sb3_damsgrad.{module}")
+    seen: list[str] = []
+
+    def run(output_dir: Path, variants: list, *args: object, **kwargs: object) -> None:
+        seen.extend(v.name for v in variants)
+        raise _Stopped
+
+    monkeypatch.setattr(experiment, "run", run)
+    with pytest.raises(_Stopped):
+        main(
+            [
+                module,
+                "--variants",
+                "t-adam",
+                "t-adam(beta3=0.99)",
+                "--betas",
+                "0.9",
+                "0.99",
+                "--output-dir",
+                str(tmp_path / "o"),
+            ]
+        )
+    assert seen[0] == "t-adam" and "t-adam(beta3=0.99)" not in seen

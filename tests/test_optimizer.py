@@ -804,3 +804,41 @@ def test_half_precision_keeps_the_t_weight_in_float32(path: str, dtype: torch.dt
     for p, q in zip(params, copy_.param_groups[0]["params"]):
         assert copy_.state[q]["t_weight"].dtype == torch.float32
         assert copy_.state[q]["t_weight"].item() == optimizer.state[p]["t_weight"].to(dtype).item()
+
+
+def test_half_precision_t_weight_starts_and_stays_in_float32() -> None:
+    """``W_0 = 999`` at ``beta1 = 0.999`` is 1000 in bfloat16; a W in the parameter's dtype (a copy
+    of an older optimizer) is taken into float32 at the next step."""
+    p, q = torch.zeros(4, dtype=torch.bfloat16), torch.zeros(4)
+    optimizer = DAmsGrad([p], lr=1e-3, betas=(0.999, 0.999), k_dof=1.0, foreach=True)
+    reference = DAmsGrad([q], lr=1e-3, betas=(0.999, 0.999), k_dof=1.0, foreach=True)
+    p.grad = torch.tensor([1.0, -2.0, 0.5, 0.25], dtype=torch.bfloat16)
+    q.grad = p.grad.float()
+    optimizer.step()
+    reference.step()
+    assert optimizer.state[p]["t_weight"].item() == pytest.approx(reference.state[q]["t_weight"].item(), rel=1e-6)
+    optimizer.state[p]["t_weight"] = optimizer.state[p]["t_weight"].to(torch.bfloat16)
+    optimizer.step()
+    assert optimizer.state[p]["t_weight"].dtype == torch.float32
+
+
+def test_a_loaded_t_weight_is_not_the_saved_optimizers_tensor() -> None:
+    p, q = torch.zeros(4), torch.zeros(4)
+    saved = DAmsGrad([p], lr=1e-3, k_dof=1.0, foreach=True)
+    p.grad = torch.ones(4)
+    saved.step()
+    loaded = DAmsGrad([q], lr=1e-3, k_dof=1.0, foreach=True)
+    loaded.load_state_dict(saved.state_dict())
+    before = loaded.state[q]["t_weight"].item()
+    p.grad = torch.full((4,), 3.0)
+    saved.step()
+    assert loaded.state[q]["t_weight"].item() == before
+
+
+@pytest.mark.parametrize("name", ["adam", "t-adam"])
+def test_adam_presets_take_list_betas(name: str) -> None:
+    """betas as a list (from YAML or JSON) are a pair too: the preset is Adam at that beta2."""
+    optimizer = PRESETS[name]([torch.zeros(2)], betas=[0.9, 0.99])
+    assert optimizer.param_groups[0]["beta3"] == 0.99
+    optimizer.add_param_group(dict(params=[torch.zeros(2)], betas=[0.8, 0.95]))
+    assert optimizer.param_groups[1]["beta3"] == 0.95

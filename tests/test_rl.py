@@ -312,3 +312,81 @@ def test_a_run_with_a_nan_return_is_left_out_by_name() -> None:
     frames, matrices = rl._score_matrix(kept)
     assert list(frames) == [1000, 2000] and matrices["td-amsgrad"].shape == (2, 2) and matrices["t-adam"].shape == (3, 2)
     assert rl._without_nan_runs(kept)[1] == ""
+
+
+def test_runs_skipped_after_a_failure_are_not_handed_on(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """Skipped runs may complete before the failed one; the caller gets the failure, not a ``None``
+    (``run_all`` reads each result's keys, and would hide the run's own error behind a TypeError)."""
+    import concurrent.futures
+
+    from sb3_damsgrad import rl
+
+    def execute(run: rl.Run, config: rl.RunConfig, path: Path) -> dict[str, object]:
+        if run.seed == 0:
+            raise RuntimeError("run 0 failed")
+        return dict(seed=run.seed)
+
+    monkeypatch.setattr(rl, "execute", execute)
+    # every future done, then handed over last-submitted first: the skipped ones before the failure
+    monkeypatch.setattr(rl, "as_completed", lambda futures: (concurrent.futures.wait(futures), list(reversed(futures)))[1])
+    runs = rl.plan(["td3"], ["InvertedPendulumBulletEnv-v0"], [parse_variant("td-amsgrad")], [0, 1, 2, 3])
+    config = rl.RunConfig(tmp_path, steps=200, eval_freq=100)
+    handed: list[object] = []
+    with pytest.raises(RuntimeError, match="run 0 failed"):
+        handed.extend(rl._local_backend([(run, tmp_path / "td3.yml") for run in runs], config, jobs=1))
+    assert handed == []
+
+
+def test_rates_dumped_at_one_step_are_ordered_by_wall_time(tmp_path: Path) -> None:
+    from torch.utils.tensorboard import SummaryWriter
+
+    from sb3_damsgrad import rl
+
+    run = rl.Run("sac", "InvertedPendulumBulletEnv-v0", parse_variant("td-amsgrad"), 0)
+    config = rl.RunConfig(tmp_path, steps=320, eval_freq=64)
+    writer = SummaryWriter(str(run.folder(config) / "tb" / "SAC_1"))
+    for wall_time, step, rate in [(1000.0, 128, 0.5), (1003.0, 320, 0.875), (1002.0, 320, 0.375)]:
+        writer.add_scalar("damsgrad/critic_replacement_rate", rate, step, walltime=wall_time)
+    writer.close()
+    (run.folder(config) / "run.json").write_text("{}")
+    assert rl.load_replacement_rates(config, [run])[["timesteps", "rate"]].values.tolist() == [[128, 0.5], [320, 0.375]]
+
+
+@pytest.mark.parametrize("with_nan", [True, False])
+def test_the_report_names_a_run_left_out_for_nan_returns(tmp_path: Path, with_nan: bool) -> None:
+    import warnings
+
+    from sb3_damsgrad import rl
+
+    variants = [parse_variant("td-amsgrad"), parse_variant("t-adam")]
+    runs = rl.plan(["sac"], ["Env-v0"], variants, [0, 1, 2])
+    rows = [("sac", "Env-v0", v.name, s, t, float(s + t / 1000)) for v in variants for s in range(3) for t in (1000, 2000)]
+    curves = pd.DataFrame(rows, columns=["algo", "env", "variant", "seed", "timesteps", "return"])
+    if with_nan:  # both of the run's evaluations: it is named once
+        curves.loc[(curves["variant"] == "td-amsgrad") & (curves["seed"] == 2), "return"] = float("nan")
+    rates = pd.DataFrame(
+        [("sac", "Env-v0", v.name, s, "critic", 1000, 0.5) for v in variants for s in range(3)],
+        columns=["algo", "env", "variant", "seed", "optimizer", "timesteps", "rate"],
+    )
+    infos = [
+        {
+            "algo": "sac",
+            "env": "Env-v0",
+            "variant": v.name,
+            "seed": s,
+            "beta3": 0.999,
+            "optimizer_updates": 10,
+            "wall_time_s": 1.0,
+        }
+        for v in variants
+        for s in range(3)
+    ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        text = rl.report(runs, rl.RunConfig(tmp_path, steps=2000, eval_freq=1000), infos, reps=50, results=(curves, rates))
+    finals = pd.read_csv(tmp_path / "final_scores.csv")
+    if with_nan:
+        assert "Left out of the scores and curves, for NaN evaluation returns: sac Env-v0 td-amsgrad seed 2.\n" in text
+        assert len(finals) == 5 and not finals["return"].isna().any()
+    else:
+        assert "Left out" not in text and len(finals) == 6

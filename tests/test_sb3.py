@@ -266,6 +266,10 @@ def test_swap_rejects_bad_hyperparameters_before_changing_the_agent() -> None:
         swap_optimizer(model, "td-amsgrad", lr=1e-3)
     with pytest.raises(ValueError, match=r"lr=0\.001"):
         SwapOptimizerCallback(optimizer_kwargs=dict(lr=1e-3))
+    with pytest.raises(ValueError, match=r"params=.*cannot be given"):
+        swap_optimizer(model, "td-amsgrad", params=[torch.zeros(1)])
+    with pytest.raises(ValueError, match=r"params=.*cannot be given"):
+        SwapOptimizerCallback(optimizer_kwargs=dict(params=[]))
     assert model.policy.optimizer is before and not math.isnan(before.param_groups[0]["lr"])
 
 

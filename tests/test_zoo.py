@@ -245,3 +245,24 @@ def test_an_atari_game_takes_rl_zoo3s_atari_entry() -> None:
         del gymnasium.envs.registry["FakePongNoFrameskip-v4"]
     with pytest.raises(ValueError, match=r"no tuned sac hyperparameters for env='FakePongNoFrameskip-v4'.*'default'"):
         zoo_hyperparams("sac", "FakePongNoFrameskip-v4")
+
+
+def test_only_an_atari_game_takes_the_atari_entry(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Other registered envs, and unknown ids, are refused; a game's own entry comes first, as in rl_zoo3."""
+    import dataclasses
+
+    import gymnasium
+
+    for env_id in ("FrozenLake-v1", "NoSuchEnv-v0"):
+        with pytest.raises(ValueError, match=f"no tuned ppo hyperparameters for env='{env_id}'"):
+            zoo_hyperparams("ppo", env_id)
+    gymnasium.register(id="FakePongNoFrameskip-v4", entry_point="ale_py.env:AtariEnv")
+    try:
+        with pytest.raises(ValueError) as refused:  # sac.yml has no atari entry to stand in
+            zoo_hyperparams("sac", "FakePongNoFrameskip-v4")
+        assert "nor for atari" not in str(refused.value)
+    finally:
+        del gymnasium.envs.registry["FakePongNoFrameskip-v4"]
+    spec = gymnasium.envs.registry["CartPole-v1"]
+    monkeypatch.setitem(gymnasium.envs.registry, "CartPole-v1", dataclasses.replace(spec, entry_point="ale_py.env:AtariEnv"))
+    assert zoo_hyperparams("ppo", "CartPole-v1")["policy"] == "MlpPolicy"
