@@ -288,7 +288,24 @@ def benchmark_set(
             optimizer.step()
     synchronize(device)
     timings = Timings(name, numel(shapes), len(shapes), steps, {label: [] for label in optimizers})
-    order = list(optimizers)
+
+    def run(label: str) -> None:
+        timings.per_round[label].append(time_steps(optimizers[label], steps, device))
+
+    interleaved_rounds(list(optimizers), rounds, seed, run)
+    return timings
+
+
+def interleaved_rounds(labels: Sequence[str], rounds: int, seed: int, run: Callable[[str], None]) -> None:
+    """Call ``run(label)`` once per label in each round, in a freshly shuffled order every round (so
+    that load from other processes hits every contender alike), with the garbage collector off.
+
+    :param labels: the contenders
+    :param rounds: number of rounds
+    :param seed: seed of the round order
+    :param run: times one contender once and keeps the result
+    """
+    order = list(labels)
     rng = random.Random(seed)
     gc.collect()
     gc.disable()
@@ -296,10 +313,9 @@ def benchmark_set(
         for _ in range(rounds):
             rng.shuffle(order)
             for label in order:
-                timings.per_round[label].append(time_steps(optimizers[label], steps, device))
+                run(label)
     finally:
         gc.enable()
-    return timings
 
 
 # ---------------------------------------------------------------------------- reporting

@@ -17,9 +17,6 @@ median time over rounds and the median of the per-round ratios to torch's fused 
 from __future__ import annotations
 
 import argparse
-import gc
-import random
-import statistics
 import time
 from collections.abc import Callable
 from typing import Any
@@ -27,12 +24,25 @@ from typing import Any
 import torch
 
 # this folder's step-time benchmark, for the same tensors and contenders
-from step_time import DEFAULT, FUSED_BASELINE, LARGE_SIZE, TD_DEFAULT, contenders, copy_params, make_tensors, param_sets
+from step_time import (
+    DEFAULT,
+    FUSED_BASELINE,
+    LARGE_SIZE,
+    TD_DEFAULT,
+    Timings,
+    contenders,
+    copy_params,
+    interleaved_rounds,
+    make_tensors,
+    numel,
+    param_sets,
+)
 
 import sb3_damsgrad.optimizer as optimizer_module
 
 SHAPES = param_sets()[LARGE_SIZE]
 FLOOR = "default + one-pass reduction"
+REDUCTION = "td-AmsGrad reduction"
 
 
 def build(name: str) -> torch.optim.Optimizer:
@@ -96,34 +106,28 @@ def main() -> None:
             parser.error(f"--compiled: torch.compile failed on this machine: {type(error).__name__}: {error}")
         passes["one-pass reduction"] = lambda: one_pass(grads, exp_avgs, exp_avg_sqs)
     timers: dict[str, Callable[[], object]] = {**passes, **{name: optimizer.step for name, optimizer in optimizers.items()}}
-    times: dict[str, list[float]] = {name: [] for name in [*optimizers, "td-AmsGrad reduction", *passes]}
+    per_round: dict[str, list[float]] = {name: [] for name in [*optimizers, REDUCTION, *passes]}
+    timings = Timings(LARGE_SIZE, numel(SHAPES), len(SHAPES), args.steps, per_round)
     for run in timers.values():  # untimed: first touches of the scratch buffers and caches
         run()
-    order = list(timers)
-    rng = random.Random(0)
-    gc.collect()
-    gc.disable()
-    try:
-        for _ in range(args.rounds):
-            rng.shuffle(order)  # a fresh order each round: a slow spell of the machine hits every contender
-            for name in order:
-                reduction[0] = 0.0
-                start = time.perf_counter()
-                for _ in range(args.steps):
-                    timers[name]()
-                times[name].append((time.perf_counter() - start) / args.steps * 1e3)
-                if name == TD_DEFAULT:
-                    times["td-AmsGrad reduction"].append(reduction[0] / args.steps * 1e3)
-    finally:
-        gc.enable()
+
+    def run_timed(name: str) -> None:
+        reduction[0] = 0.0
+        start = time.perf_counter()
+        for _ in range(args.steps):
+            timers[name]()
+        per_round[name].append((time.perf_counter() - start) / args.steps)
+        if name == TD_DEFAULT:
+            per_round[REDUCTION].append(reduction[0] / args.steps)
+
+    interleaved_rounds(list(timers), args.rounds, 0, run_timed)
     if args.compiled:
-        times[FLOOR] = [a + b for a, b in zip(times[DEFAULT], times["one-pass reduction"])]
-    baseline = times[FUSED_BASELINE]
-    print(f"mlp-10M ({sum(torch.Size(s).numel() for s in SHAPES):,} parameters), {args.rounds} rounds x {args.steps} steps")
-    for name, values in times.items():
+        per_round[FLOOR] = [a + b for a, b in zip(per_round[DEFAULT], per_round["one-pass reduction"])]
+    print(f"mlp-10M ({timings.numel:,} parameters), {args.rounds} rounds x {args.steps} steps")
+    for name in per_round:
         # as in step_time.py: the median of the per-round ratios, each against the same round's baseline
-        ratio = statistics.median(value / base for value, base in zip(values, baseline))
-        print(f"{name:28s} median {statistics.median(values):8.2f} ms/step   {ratio:5.2f}x {FUSED_BASELINE}")
+        ratio = timings.ratio(name, FUSED_BASELINE)
+        print(f"{name:28s} median {timings.median_time(name) * 1e3:8.2f} ms/step   {ratio:5.2f}x {FUSED_BASELINE}")
 
 
 if __name__ == "__main__":

@@ -664,7 +664,6 @@ def plot(runs: pd.DataFrame, curves: pd.DataFrame, summary: pd.DataFrame, varian
     )
     for column, (quantity, title) in enumerate(lower):
         ax = axes[1, column]
-        plotted = curves[quantity].to_numpy(dtype=float)
         for variant in variants:
             values = curves[curves["variant"] == variant.name].dropna(subset=[quantity]).groupby("step")[quantity].mean()
             ax.plot(values.index, values.to_numpy(), color=colors[variant.name], label=display_name(variant.name))
@@ -673,7 +672,7 @@ def plot(runs: pd.DataFrame, curves: pd.DataFrame, summary: pd.DataFrame, varian
             ax.set_yscale("symlog", linthresh=1e-4)
             ax.set_ylim(0.0, 2.0)
         else:
-            _log_scale_if_positive(ax, plotted, "log" if quantity != "loss" else "symlog")
+            _log_scale_if_positive(ax, curves[quantity].to_numpy(dtype=float), "log" if quantity != "loss" else "symlog")
         ax.set_xlabel("optimizer updates")
         ax.set_title(title, fontsize=10)
         ax.grid(True, which="major", alpha=0.3)

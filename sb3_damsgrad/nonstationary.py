@@ -524,7 +524,7 @@ def main(args: argparse.Namespace) -> int:
     except ValueError as error:
         print(f"sb3-damsgrad nonstationary: error: {error}", file=sys.stderr)
         return 2
-    variants = expand_variants(args.variants, args.beta3, betas=(args.betas[0], args.betas[1]))
+    variants = expand_variants(args.variants, args.beta3, betas=config.betas)
     for beta3 in args.beta3:
         if beta3 <= config.betas[1]:
             print(f"note: beta3={beta3:g} <= beta2={config.betas[1]:g} makes d-AmsGrad plain Adam")

@@ -289,9 +289,13 @@ def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dty
     return sums
 
 
+#: the half-precision dtypes, whose foreach ops round a Python scalar and whose t-momentum accumulates in float32
+_HALF_DTYPES = (torch.float16, torch.bfloat16)
+
+
 def _accumulation_dtype(dtype: torch.dtype) -> torch.dtype:
     """The dtype the t-momentum's reduction and weights are computed in: float32 for half precision."""
-    return torch.float32 if dtype in (torch.float16, torch.bfloat16) else dtype
+    return torch.float32 if dtype in _HALF_DTYPES else dtype
 
 
 def _initial_t_weight(param: Tensor, beta1: float) -> Tensor:
@@ -425,7 +429,7 @@ def _multi_tensor_damsgrad(
     if beta3 != 1.0:
         # v_max decays by the number v decays by above (torch's Adam gives beta2 as a Python number),
         # which half precision rounds: so beta3 = beta2 keeps v_max = v, Adam, in every dtype
-        half = params[0].dtype in (torch.float16, torch.bfloat16)
+        half = params[0].dtype in _HALF_DTYPES
         torch._foreach_mul_(bucket.max_exp_avg_sqs, beta3 if half else _scalar(beta3, params[0].device))
     torch._foreach_maximum_(bucket.max_exp_avg_sqs, bucket.exp_avg_sqs)
     if track:
@@ -850,8 +854,7 @@ class DAmsGrad(Optimizer):
                     state["max_exp_avg_sq"] = state["exp_avg_sq"].clone(memory_format=torch.preserve_format)
                 if key in saved_t_weights:
                     # torch's loading cast it to the parameter's dtype, which rounds a float32 weight
-                    saved_t = saved_t_weights[key]
-                    state["t_weight"] = saved_t.to(_accumulation_dtype(p.dtype), copy=True).to(p.device)
+                    state["t_weight"] = saved_t_weights[key].to(p.device, _accumulation_dtype(p.dtype), copy=True)
                 elif "t_weight" not in state:
                     state["t_weight"] = _initial_t_weight(p, beta1)
 
