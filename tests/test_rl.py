@@ -270,7 +270,8 @@ def test_report_statistics_on_hand_made_scores() -> None:
 
 def test_rates_dumped_twice_at_one_step_keep_the_whole_window(tmp_path: Path) -> None:
     """The callback's dump at training end may share the step of the evaluation's last dump; the
-    earlier record there holds a whole window, the later one only the update after the last step."""
+    earlier record there (by wall time, whatever the order in the file) holds a whole window, the
+    later one only the update after the last step."""
     from torch.utils.tensorboard import SummaryWriter
 
     from sb3_damsgrad import rl
@@ -279,8 +280,9 @@ def test_rates_dumped_twice_at_one_step_keep_the_whole_window(tmp_path: Path) ->
     config = rl.RunConfig(tmp_path, steps=320, eval_freq=64)
     folder = run.folder(config)
     writer = SummaryWriter(str(folder / "tb" / "SAC_1"))
-    for wall_time, (step, rate) in enumerate([(128, 0.5), (192, 0.25), (320, 0.375), (320, 0.875)]):  # exact in float32
-        writer.add_scalar("damsgrad/critic_replacement_rate", rate, step, walltime=1000.0 + wall_time)
+    # rates exact in float32; the last two written out of wall-time order
+    for wall_time, step, rate in [(1000.0, 128, 0.5), (1001.0, 192, 0.25), (1003.0, 320, 0.875), (1002.0, 320, 0.375)]:
+        writer.add_scalar("damsgrad/critic_replacement_rate", rate, step, walltime=wall_time)
     writer.add_scalar("damsgrad/critic/qf0.weight_replacement_rate", 0.1, 128, walltime=1000.0)  # per layer: left out
     writer.close()
     (folder / "run.json").write_text("{}")
@@ -335,21 +337,6 @@ def test_runs_skipped_after_a_failure_are_not_handed_on(monkeypatch: pytest.Monk
     with pytest.raises(RuntimeError, match="run 0 failed"):
         handed.extend(rl._local_backend([(run, tmp_path / "td3.yml") for run in runs], config, jobs=1))
     assert handed == []
-
-
-def test_rates_dumped_at_one_step_are_ordered_by_wall_time(tmp_path: Path) -> None:
-    from torch.utils.tensorboard import SummaryWriter
-
-    from sb3_damsgrad import rl
-
-    run = rl.Run("sac", "InvertedPendulumBulletEnv-v0", parse_variant("td-amsgrad"), 0)
-    config = rl.RunConfig(tmp_path, steps=320, eval_freq=64)
-    writer = SummaryWriter(str(run.folder(config) / "tb" / "SAC_1"))
-    for wall_time, step, rate in [(1000.0, 128, 0.5), (1003.0, 320, 0.875), (1002.0, 320, 0.375)]:
-        writer.add_scalar("damsgrad/critic_replacement_rate", rate, step, walltime=wall_time)
-    writer.close()
-    (run.folder(config) / "run.json").write_text("{}")
-    assert rl.load_replacement_rates(config, [run])[["timesteps", "rate"]].values.tolist() == [[128, 0.5], [320, 0.375]]
 
 
 @pytest.mark.parametrize("with_nan", [True, False])
