@@ -76,6 +76,8 @@ def validate_hyperparameters(group: dict[str, Any]) -> None:
     if not isinstance(betas, (tuple, list)) or len(betas) != 2:
         raise ValueError(f"Invalid betas={betas!r}: it must be a pair (beta1, beta2)")
     for index, beta in enumerate(betas):
+        if isinstance(beta, Tensor):
+            raise ValueError(f"Invalid beta parameter at index {index}: betas as Tensors are not supported, give numbers")
         if not _is_number(beta) or not 0.0 <= beta < 1.0:
             raise ValueError(f"Invalid beta parameter at index {index}: betas={betas!r}, each must lie in [0, 1)")
     beta3 = group["beta3"]
@@ -92,6 +94,12 @@ def validate_hyperparameters(group: dict[str, Any]) -> None:
             raise ValueError(f"Invalid {flag}={group[flag]!r}: it must be True, False or None")
     if group.get("foreach") and group.get("fused"):
         raise ValueError("foreach=True and fused=True cannot be set together")
+    # (over the group's keys: dynamo, tracing a compiled step, fails on `key in group`)
+    for key in [key for key in group if key in _ADAM_ONLY_KEYS]:
+        raise ValueError(
+            f"Invalid param group key {key}={group[key]!r}: it is torch.optim.Adam's, which DAmsGrad does not "
+            "take (beta3 sets the AMSGrad end; there is no maximize, capturable, differentiable or AdamW decay)"
+        )
 
 
 def validate_learning(lr: float, betas: tuple[float, float]) -> None:
@@ -401,6 +409,9 @@ def _increment_steps(steps: list[Tensor]) -> None:
         torch._foreach_add_(steps, 1)
 
 
+# torch.compile(optimizer.step) runs it eagerly: traced, the step counts are tensors, and dynamo's
+# fake tensors fail on _foreach_addcdiv_ with a list of them (stacked, on a "meta" device)
+@torch._disable_dynamo
 def _multi_tensor_damsgrad(
     bucket: _Bucket,
     grads: list[Tensor],
@@ -415,6 +426,8 @@ def _multi_tensor_damsgrad(
     track: bool,
 ) -> None:
     params = bucket.params
+    # a compiled step hands a tensor lr over as it is (this function runs untraced)
+    lr = lr.item() if isinstance(lr, Tensor) else lr
     _increment_steps(bucket.state_steps)
     if weight_decay != 0:
         grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
@@ -630,7 +643,10 @@ class DAmsGrad(Optimizer):
         param_group["params"] = params = [params] if isinstance(params, Tensor) else list(params)
         if merged["fused"]:
             for p in params:
-                self._check_fused(p)
+                # (name, tensor) pairs as torch takes them; anything else torch's add_param_group refuses
+                p = p[1] if isinstance(p, tuple) and len(p) == 2 else p
+                if isinstance(p, Tensor):
+                    self._check_fused(p)
         if "betas" in param_group:
             param_group["betas"] = tuple(param_group["betas"])
         if _is_number(param_group.get("k_dof")):
@@ -650,10 +666,10 @@ class DAmsGrad(Optimizer):
 
     def _check_group(self, index: int, group: dict[str, Any]) -> None:
         """Validate a param group's hyperparameters again if they changed since its last step (an LR
-        schedule or a user may edit ``param_groups``); a tensor ``lr`` is checked when it is replaced."""
+        schedule or a user may edit ``param_groups``, a tensor ``lr`` in place)."""
         lr, betas = group["lr"], group["betas"]
         key = (
-            id(lr) if isinstance(lr, Tensor) else lr,
+            (id(lr), lr._version) if isinstance(lr, Tensor) else lr,
             # a copy: a list edited in place would still equal the key it is stored in
             tuple(betas) if isinstance(betas, list) else betas,
             group["beta3"],
@@ -829,14 +845,39 @@ class DAmsGrad(Optimizer):
         :param state_dict: the state dict
         """
         own = [{key: group[key] for key in ("beta3", "k_dof", "foreach", "fused")} for group in self.param_groups]
-        saved_groups = state_dict["param_groups"]
-        for index, (saved, kept, group) in enumerate(zip(saved_groups, own, self.param_groups)):
-            self._check_loadable(index, saved, kept, state_dict["state"], group["params"])
-        self._drop_cache()
-        saved_t_weights = {
-            key: state["t_weight"] for key, state in state_dict["state"].items() if isinstance(state.get("t_weight"), Tensor)
-        }
-        super().load_state_dict(state_dict)
+        loaded: dict[str, Any] = {}
+
+        def check(optimizer: Optimizer, state_dict: dict[str, Any]) -> None:
+            # the last pre-hook: it sees the dict the caller's hooks made, and raises before anything is loaded
+            for index, (saved, kept, group) in enumerate(zip(state_dict["param_groups"], own, self.param_groups)):
+                self._check_loadable(index, saved, kept, state_dict["state"], group["params"])
+            self._drop_cache()
+            loaded["groups"] = state_dict["param_groups"]
+            loaded["t_weights"] = {
+                key: state["t_weight"]
+                for key, state in state_dict["state"].items()
+                if isinstance(state.get("t_weight"), Tensor)
+            }
+
+        def complete(optimizer: Optimizer) -> None:
+            # the first post-hook: the caller's see the state as it will step
+            self._complete_loaded(loaded["groups"], own, loaded["t_weights"])
+
+        handles = (
+            self.register_load_state_dict_pre_hook(check),
+            self.register_load_state_dict_post_hook(complete, prepend=True),
+        )
+        try:
+            super().load_state_dict(state_dict)
+        finally:
+            for handle in handles:
+                handle.remove()
+
+    def _complete_loaded(
+        self, saved_groups: list[dict[str, Any]], own: list[dict[str, Any]], saved_t_weights: dict[Any, Tensor]
+    ) -> None:
+        """Make a loaded state DAmsGrad's: this optimizer's ``beta3`` / ``k_dof`` where the saved groups
+        have none and its own path always, no Adam-only keys, ``v_max`` and ``t_weight`` for every state."""
         for group, saved, kept in zip(self.param_groups, saved_groups, own):
             for key, value in kept.items():
                 if key not in saved or key in ("foreach", "fused"):

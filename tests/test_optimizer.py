@@ -842,3 +842,101 @@ def test_adam_presets_take_list_betas(name: str) -> None:
     assert optimizer.param_groups[0]["beta3"] == 0.99
     optimizer.add_param_group(dict(params=[torch.zeros(2)], betas=[0.8, 0.95]))
     assert optimizer.param_groups[1]["beta3"] == 0.95
+
+
+@pytest.mark.parametrize(("k_dof", "tensor_lr"), [(math.inf, False), (1.0, False), (math.inf, True)])
+def test_a_compiled_step_matches_the_eager_one(path: str, k_dof: float, tensor_lr: bool) -> None:
+    """``torch.compile(optimizer.step)`` runs (the eager backend: dynamo's tracing, where a step count
+    is a tensor, without a C++ compile). The loop traced takes its bias corrections from the float32
+    step tensors, as torch's compiled Adam does: float32 precision in float64. The foreach path runs
+    untraced and the fused path is one kernel call either way: to the bit."""
+    runs = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        params = [torch.randn(shape, dtype=torch.float64, requires_grad=True) for shape in SHAPES]
+        lr = torch.tensor(0.01) if tensor_lr else 0.01
+        optimizer = DAmsGrad(params, lr=lr, beta3=0.99, k_dof=k_dof, **PATHS[path])
+        step = torch.compile(optimizer.step, backend="eager") if compiled else optimizer.step
+        for grads in gradient_stream(SHAPES, 3, seed=1):
+            set_grads(params, grads)
+            step()
+            if tensor_lr:  # as torch's schedulers change a tensor lr: in place
+                optimizer.param_groups[0]["lr"].mul_(0.5)
+        torch._dynamo.reset()
+        runs.append([p.detach() for p in params])
+    rtol = 1e-5 if path == "single_tensor" else 0.0
+    torch.testing.assert_close(runs[1], runs[0], rtol=rtol, atol=0)
+
+
+def test_named_parameters_are_taken_on_every_path(path: str) -> None:
+    model = torch.nn.Linear(3, 2)
+    optimizer = DAmsGrad(model.named_parameters(), lr=0.1, **PATHS[path])
+    assert optimizer.param_groups[0]["param_names"] == ["weight", "bias"]
+    model(torch.ones(1, 3)).sum().backward()
+    optimizer.step()
+    with pytest.raises(TypeError, match="Tensors"):
+        DAmsGrad([torch.zeros(2), 3.0], **PATHS[path])
+
+
+@pytest.mark.parametrize("key", ["amsgrad", "maximize", "capturable", "differentiable", "decoupled_weight_decay"])
+def test_a_param_group_with_an_adam_only_key_is_refused(key: str) -> None:
+    """The constructor refuses these keywords; a param group holding one is refused by name too
+    (it was ignored, and the optimizer then refused its own state dict)."""
+    p = torch.zeros(3, requires_grad=True)
+    with pytest.raises(ValueError, match=key):
+        DAmsGrad([dict(params=[p], **{key: True})])
+    optimizer = DAmsGrad([p])
+    with pytest.raises(ValueError, match=key):
+        optimizer.add_param_group(dict(params=[torch.zeros(2, requires_grad=True)], **{key: False}))
+    assert len(optimizer.param_groups) == 1
+
+
+def test_load_state_dict_hooks_see_and_shape_what_is_loaded() -> None:
+    """Pre-hooks run before the checks and their dict is the one loaded; post-hooks see the loaded
+    state complete (beta3, v_max, t_weight) and their edits stay, as torch's Optimizer promises."""
+    adam_param = torch.ones(3, requires_grad=True)
+    adam = torch.optim.Adam([adam_param])
+    adam_param.grad = torch.ones(3)
+    adam.step()
+    legacy = copy.deepcopy(adam.state_dict())
+    legacy["state"][0]["m"] = legacy["state"][0].pop("exp_avg")
+
+    def rename(optimizer: torch.optim.Optimizer, state_dict: dict) -> dict:
+        state_dict = copy.deepcopy(state_dict)
+        state_dict["state"][0]["exp_avg"] = state_dict["state"][0].pop("m")
+        state_dict["state"][0]["t_weight"] = torch.tensor(5.0)
+        return state_dict
+
+    seen = {}
+
+    def edit(optimizer: torch.optim.Optimizer) -> None:
+        group = optimizer.param_groups[0]
+        seen.update(keys=sorted(optimizer.state[p]), beta3=group.get("beta3"), adam_keys="amsgrad" in group)
+        group["beta3"] = 0.5
+
+    p = torch.ones(3, requires_grad=True)
+    optimizer = DAmsGrad([p], beta3=0.9999, k_dof=1.0)
+    optimizer.register_load_state_dict_pre_hook(rename)
+    optimizer.register_load_state_dict_post_hook(edit)
+    optimizer.load_state_dict(legacy)
+    assert seen == dict(keys=["exp_avg", "exp_avg_sq", "max_exp_avg_sq", "step", "t_weight"], beta3=0.9999, adam_keys=False)
+    assert optimizer.param_groups[0]["beta3"] == 0.5
+    assert optimizer.state[p]["t_weight"].item() == 5.0
+    assert torch.equal(optimizer.state[p]["exp_avg"], adam.state[adam_param]["exp_avg"])
+
+
+def test_a_tensor_lr_edited_in_place_is_checked_again(path: str) -> None:
+    p = torch.zeros(3, requires_grad=True)
+    optimizer = DAmsGrad([p], lr=torch.tensor(0.1), **PATHS[path])
+    p.grad = torch.ones(3)
+    optimizer.step()
+    before = p.detach().clone()
+    optimizer.param_groups[0]["lr"].fill_(-5.0)
+    with pytest.raises(ValueError, match="lr"):
+        optimizer.step()
+    assert torch.equal(p, before)
+
+
+def test_tensor_betas_are_refused_as_tensors() -> None:
+    with pytest.raises(ValueError, match="Tensor"):
+        DAmsGrad([torch.zeros(2, requires_grad=True)], betas=(torch.tensor(0.9), torch.tensor(0.999)))
