@@ -72,14 +72,7 @@ def validate_hyperparameters(group: dict[str, Any]) -> None:
     eps = group["eps"]
     if not _is_number(eps) or not 0.0 <= eps < math.inf:
         raise ValueError(f"Invalid epsilon eps={eps!r}: it must be finite and >= 0")
-    betas = group["betas"]
-    if not isinstance(betas, (tuple, list)) or len(betas) != 2:
-        raise ValueError(f"Invalid betas={betas!r}: it must be a pair (beta1, beta2)")
-    for index, beta in enumerate(betas):
-        if isinstance(beta, Tensor):
-            raise ValueError(f"Invalid beta parameter at index {index}: betas as Tensors are not supported, give numbers")
-        if not _is_number(beta) or not 0.0 <= beta < 1.0:
-            raise ValueError(f"Invalid beta parameter at index {index}: betas={betas!r}, each must lie in [0, 1)")
+    _validate_betas(group["betas"])
     beta3 = group["beta3"]
     if not _is_number(beta3) or not 0.0 <= beta3 <= 1.0:
         raise ValueError(f"Invalid beta3={beta3!r}: it must lie in [0, 1]")
@@ -100,6 +93,17 @@ def validate_hyperparameters(group: dict[str, Any]) -> None:
             f"Invalid param group key {key}={group[key]!r}: it is torch.optim.Adam's, which DAmsGrad does not "
             "take (beta3 sets the AMSGrad end; there is no maximize, capturable, differentiable or AdamW decay)"
         )
+
+
+def _validate_betas(betas: Any) -> None:
+    """Raise a ``ValueError`` unless ``betas`` is a pair of numbers in [0, 1)."""
+    if not isinstance(betas, (tuple, list)) or len(betas) != 2:
+        raise ValueError(f"Invalid betas={betas!r}: it must be a pair (beta1, beta2)")
+    for index, beta in enumerate(betas):
+        if isinstance(beta, Tensor):
+            raise ValueError(f"Invalid beta parameter at index {index}: betas as Tensors are not supported, give numbers")
+        if not _is_number(beta) or not 0.0 <= beta < 1.0:
+            raise ValueError(f"Invalid beta parameter at index {index}: betas={betas!r}, each must lie in [0, 1)")
 
 
 def validate_learning(lr: float, betas: tuple[float, float]) -> None:
