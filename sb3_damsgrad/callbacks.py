@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import KVWriter
 
 from sb3_damsgrad.agents import (
     ENTROPY_OPTIMIZER,
@@ -27,6 +29,22 @@ POLICY_OPTIMIZER = "policy"
 DAMSGRAD_OWN = ("beta3", "k_dof")
 
 
+class _DumpWatcher(KVWriter):
+    """An SB3 logger output that writes nothing: it hands the keys and step of each dump to ``on_dump``.
+
+    :param on_dump: called with the dumped keys and the dump's step
+    """
+
+    def __init__(self, on_dump: Callable[[Iterable[str], int], None]) -> None:
+        self.on_dump = on_dump
+
+    def write(self, key_values: dict[str, Any], key_excluded: dict[str, tuple[str, ...]], step: int = 0) -> None:
+        self.on_dump(key_values, step)
+
+    def close(self) -> None:
+        pass
+
+
 class VmaxReplacementCallback(BaseCallback):
     """Record the v_max replacement rate of every :class:`DAmsGrad` the agent owns.
 
@@ -42,7 +60,9 @@ class VmaxReplacementCallback(BaseCallback):
       and the other formats, not the stdout table, which cuts keys to 36 characters).
 
     SB3 trains once more after the last environment step: that update's rates are recorded and
-    dumped when training ends. Counting stays on the parameters' device; the callback syncs once per
+    dumped when training ends. If the logger dumped at that same step already (an evaluation, PPO
+    after its last rollout), the record at training end covers the windows dumped there too, and
+    supersedes them as the step's last record. Counting stays on the parameters' device; the callback syncs once per
     record. It counts on every
     ``track_every``-th optimizer step (see :class:`DAmsGrad`), which keeps its cost below 1% of SAC's
     throughput on a CPU; ``track_every=1`` counts every step (about 3%). Usable from an RL Zoo YAML:
@@ -69,6 +89,9 @@ class VmaxReplacementCallback(BaseCallback):
         self._param_names: dict[int, str] = {}
         self._last_record = 0
         self._undumped: dict[str, tuple[int, int]] = {}
+        # per key, the step of its last dump and the counts of the windows dumped at that step
+        self._dumped: dict[str, tuple[int, int, int]] = {}
+        self._watcher = _DumpWatcher(self._on_dump)
         self._looked_again = False
 
     def _on_training_start(self) -> None:
@@ -81,6 +104,9 @@ class VmaxReplacementCallback(BaseCallback):
             self._param_names[id(log_ent_coef)] = "log_ent_coef"
         self._last_record = self.num_timesteps
         self._undumped = {}
+        self._dumped = {}
+        if self._watcher not in self.logger.output_formats:
+            self.logger.output_formats.append(self._watcher)
         if self.verbose >= 1:
             print(f"VmaxReplacementCallback: tracking {sorted(self.optimizers) or 'no DAmsGrad optimizer'}")
 
@@ -113,17 +139,33 @@ class VmaxReplacementCallback(BaseCallback):
 
     def _on_training_end(self) -> None:
         # the agent trained after the last _on_step, and may dump nothing more
-        self.record()
+        self._record(final=True)
         if any(key.startswith("damsgrad/") for key in self.logger.name_to_value):
             self.logger.dump(self.num_timesteps)
+        if self._watcher in self.logger.output_formats:
+            self.logger.output_formats.remove(self._watcher)
+
+    def _on_dump(self, keys: Iterable[str], step: int) -> None:
+        for key in keys:
+            if key in self._undumped:
+                replaced, total = self._undumped[key]
+                earlier_step, earlier_replaced, earlier_total = self._dumped.get(key, (step, 0, 0))
+                if earlier_step == step:
+                    replaced, total = replaced + earlier_replaced, total + earlier_total
+                self._dumped[key] = (step, replaced, total)
 
     def record(self) -> None:
         """Record the rates counted since the logger's last dump into the logger (and reset the counters)."""
+        self._record(final=False)
+
+    def _record(self, final: bool) -> None:
+        """:param final: the record at training end, which the callback dumps at once (at the step of
+        the logger's last dump, maybe: then it covers the windows dumped there too)"""
         self._last_record = self.num_timesteps
         for label, opt in self.optimizers.items():
             counts = opt.replacement_counts(reset=True)
             key = f"damsgrad/{label}_replacement_rate"
-            rate = self._rate_since_dump(key, sum(c.replaced for c in counts), sum(c.total for c in counts))
+            rate = self._rate_since_dump(key, sum(c.replaced for c in counts), sum(c.total for c in counts), final)
             if rate is None:
                 continue
             self.logger.record(key, rate)
@@ -131,7 +173,7 @@ class VmaxReplacementCallback(BaseCallback):
                 for c in counts:
                     name = self._param_names.get(id(c.param), f"param{c.group_index}")
                     layer_key = f"damsgrad/{label}/{name}_replacement_rate"
-                    layer_rate = self._rate_since_dump(layer_key, c.replaced, c.total)
+                    layer_rate = self._rate_since_dump(layer_key, c.replaced, c.total, final)
                     if layer_rate is not None:
                         # SB3's stdout table cuts keys to 36 characters, where layer names collide
                         self.logger.record(layer_key, layer_rate, exclude="stdout")
@@ -139,17 +181,22 @@ class VmaxReplacementCallback(BaseCallback):
                 for key, value in second_momentum_diagnostics(opt).items():
                     self.logger.record(f"damsgrad/{label}_{key}", value)
 
-    def _rate_since_dump(self, key: str, replaced: int, total: int) -> float | None:
+    def _rate_since_dump(self, key: str, replaced: int, total: int, final: bool) -> float | None:
         """The rate of ``key`` over this window and every earlier one the logger has not dumped yet.
 
         :param key: the logger key
         :param replaced: elements replaced in this window
         :param total: elements counted in this window
+        :param final: also over the windows dumped at the current step (see :meth:`_record`)
         :return: the rate, or ``None`` while nothing was counted since the last dump
         """
         if key in self.logger.name_to_value:  # recorded before, not dumped since
             earlier_replaced, earlier_total = self._undumped.get(key, (0, 0))
             replaced, total = replaced + earlier_replaced, total + earlier_total
+        if final and total:
+            step, dumped_replaced, dumped_total = self._dumped.get(key, (-1, 0, 0))
+            if step == self.num_timesteps:
+                replaced, total = replaced + dumped_replaced, total + dumped_total
         self._undumped[key] = (replaced, total)
         return replaced / total if total else None
 

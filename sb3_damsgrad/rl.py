@@ -402,15 +402,13 @@ def load_replacement_rates(config: RunConfig, runs: Sequence[Run]) -> pd.DataFra
                 if tag.startswith("damsgrad/") and tag.endswith("_replacement_rate") and tag.count("/") == 1:
                     optimizer = tag.removeprefix("damsgrad/").removesuffix("_replacement_rate")
                     # the callback's dump at training end can share the step of the agent's (or the
-                    # evaluation's) last dump. That earlier one is kept: it holds a whole window, the
-                    # later one only the update after the last environment step (for SAC, a few
-                    # optimizer steps, often none of them counted)
+                    # evaluation's) last dump; its record there covers the windows dumped at that
+                    # step too, so the last record of a step (by wall time) is kept
                     scalars = sorted(accumulator.Scalars(tag), key=lambda scalar: scalar.wall_time)
-                    first: dict[int, float] = {}
-                    for scalar in scalars:
-                        first.setdefault(scalar.step, scalar.value)
+                    last = {scalar.step: scalar.value for scalar in scalars}
                     rows += [
-                        (run.algo, run.env, run.variant.name, run.seed, optimizer, step, rate) for step, rate in first.items()
+                        (run.algo, run.env, run.variant.name, run.seed, optimizer, step, rate)
+                        for step, rate in sorted(last.items())
                     ]
     return pd.DataFrame(rows, columns=["algo", "env", "variant", "seed", "optimizer", "timesteps", "rate"])
 

@@ -268,10 +268,10 @@ def test_report_statistics_on_hand_made_scores() -> None:
     pd.testing.assert_frame_equal(improvement_table(finals.sample(frac=1.0, random_state=1), reps=200), table)
 
 
-def test_rates_dumped_twice_at_one_step_keep_the_whole_window(tmp_path: Path) -> None:
+def test_rates_dumped_twice_at_one_step_keep_the_later_record(tmp_path: Path) -> None:
     """The callback's dump at training end may share the step of the evaluation's last dump; the
-    earlier record there (by wall time, whatever the order in the file) holds a whole window, the
-    later one only the update after the last step."""
+    later record there (by wall time, whatever the order in the file) covers both windows (PPO's
+    last training is in it alone)."""
     from torch.utils.tensorboard import SummaryWriter
 
     from sb3_damsgrad import rl
@@ -290,7 +290,7 @@ def test_rates_dumped_twice_at_one_step_keep_the_whole_window(tmp_path: Path) ->
     assert rates[["optimizer", "timesteps", "rate"]].values.tolist() == [
         ["critic", 128, 0.5],
         ["critic", 192, 0.25],
-        ["critic", 320, 0.375],
+        ["critic", 320, 0.875],
     ]
 
 

@@ -190,9 +190,9 @@ def test_records_land_every_log_freq_steps_and_tracking_starts_fresh() -> None:
     at: list[int] = []
 
     class Spy(VmaxReplacementCallback):
-        def record(self) -> None:
+        def _record(self, final: bool) -> None:
             at.append(self.num_timesteps)
-            super().record()
+            super()._record(final)
 
     model = make_model("sac", optimizer_class=TdAmsGrad)
     model.actor.optimizer.track_replacements = True
@@ -300,15 +300,23 @@ def count_windows(monkeypatch: pytest.MonkeyPatch) -> list[tuple[int, int]]:
 
 def test_the_update_after_the_last_step_is_logged(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """PPO trains after its last rollout (192 = 3 x 64, on a record): each of the 3 train() calls
-    reaches the log, the last one through the callback's dump at training end."""
+    reaches the log, the last one through the callback's dump at training end. SB3 dumped the
+    second at that same step, so the last record there covers both: the step's last record is the
+    rate of everything since the previous step's (a reader keeping one value per step keeps it)."""
     windows = count_windows(monkeypatch)
     model = PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu",
                 policy_kwargs=dict(optimizer_class=TdAmsGrad))  # fmt: skip
     model.set_logger(configure(str(tmp_path), ["csv"]))
-    model.learn(192, callback=VmaxReplacementCallback(log_freq=64, track_every=1))
-    rates = pd.read_csv(tmp_path / "progress.csv")["damsgrad/policy_replacement_rate"].dropna().to_list()
+    callback = VmaxReplacementCallback(log_freq=64, track_every=1)
+    model.learn(192, callback=callback)
+    table = pd.read_csv(tmp_path / "progress.csv").dropna(subset=["damsgrad/policy_replacement_rate"])
     assert len(windows) == 3
-    assert rates == pytest.approx([replaced / total for replaced, total in windows], rel=1e-12)
+    (r1, t1), (r2, t2), (r3, t3) = windows
+    assert table["damsgrad/policy_replacement_rate"].to_list() == pytest.approx(
+        [r1 / t1, r2 / t2, (r2 + r3) / (t2 + t3)], rel=1e-12
+    )
+    assert table["time/total_timesteps"].iloc[1] == 192
+    assert callback._watcher not in model.logger.output_formats  # gone with the training
 
 
 def test_records_between_two_dumps_are_merged(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
