@@ -1043,7 +1043,8 @@ class DAmsGrad(Optimizer):
         return counts
 
     def replacement_rate(self) -> float:
-        """Fraction of elements, over all parameters and steps since the previous call, whose ``v_max``
+        """Fraction of elements, over all parameters and the counted steps since the counters were last
+        reset (by this, :meth:`replacement_counts` or :meth:`group_replacement_rates`), whose ``v_max``
         was replaced by ``v_t`` (that is, ``v_t >= beta3 * v_max_{t-1}``). Resets the counters.
 
         :return: the fraction, or ``nan`` if no step was counted
