@@ -62,10 +62,10 @@ class VmaxReplacementCallback(BaseCallback):
     SB3 trains once more after the last environment step: that update's rates are recorded and
     dumped when training ends. If the logger dumped at that same step already (an evaluation, PPO
     after its last rollout), the record at training end covers the windows dumped there too, and
-    supersedes them as the step's last record. Counting stays on the parameters' device; the callback syncs once per
-    record. It counts on every
-    ``track_every``-th optimizer step (see :class:`DAmsGrad`), which keeps its cost below 1% of SAC's
-    throughput on a CPU; ``track_every=1`` counts every step (about 3%). Usable from an RL Zoo YAML:
+    supersedes them as the step's last record. Counting stays on the parameters' device; the
+    callback syncs once per record. It counts on every ``track_every``-th optimizer step (see
+    :class:`DAmsGrad`), which keeps its cost below 1% of SAC's throughput on a CPU;
+    ``track_every=1`` counts every step (about 3%). Usable from an RL Zoo YAML:
     ``callback: [sb3_damsgrad.VmaxReplacementCallback: {log_freq: 1000}]``.
 
     :param log_freq: record every this many environment steps (summed over envs)
