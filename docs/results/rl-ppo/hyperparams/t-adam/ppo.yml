@@ -11,7 +11,7 @@ InvertedPendulumBulletEnv-v0:
   ent_coef: 0.0
   learning_rate: 0.00025
   clip_range: 0.2
-  policy_kwargs: dict(optimizer_class=__import__('sb3_damsgrad').TAdam, optimizer_kwargs=dict(eps=1e-5))
+  policy_kwargs: dict(optimizer_class=__import__('sb3_damsgrad').TAdam, optimizer_kwargs=dict(eps=1e-05))
   callback:
   - sb3_damsgrad.VmaxReplacementCallback:
       log_freq: 1000

@@ -14,6 +14,6 @@ InvertedPendulumBulletEnv-v0:
   policy_kwargs: dict(log_std_init=-3, net_arch=[400, 300], use_expln=True, optimizer_class=__import__('sb3_damsgrad').TAmsGrad)
   callback:
   - sb3_damsgrad.SwapOptimizerCallback:
-      optimizer: t-amsgrad
+      optimizer: policy
   - sb3_damsgrad.VmaxReplacementCallback:
       log_freq: 1000

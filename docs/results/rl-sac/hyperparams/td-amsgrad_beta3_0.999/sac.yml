@@ -14,8 +14,6 @@ InvertedPendulumBulletEnv-v0:
   policy_kwargs: dict(log_std_init=-3, net_arch=[400, 300], use_expln=True, optimizer_class=__import__('sb3_damsgrad').TdAmsGrad, optimizer_kwargs=dict(beta3=0.999))
   callback:
   - sb3_damsgrad.SwapOptimizerCallback:
-      optimizer: td-amsgrad
-      optimizer_kwargs:
-        beta3: 0.999
+      optimizer: policy
   - sb3_damsgrad.VmaxReplacementCallback:
       log_freq: 1000
