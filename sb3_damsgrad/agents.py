@@ -112,6 +112,13 @@ def swap_optimizer(
             f"them all as one class; swap them all, or only {ENTROPY_OPTIMIZER!r}"
         )
     for name in todo:
+        if not isinstance(optimizers[name], (torch.optim.Adam, DAmsGrad)):
+            # checked for all before any is swapped
+            raise ValueError(
+                f"{name} is a {type(optimizers[name]).__name__}, whose state has no Adam moments to carry over: "
+                "only torch.optim.Adam and DAmsGrad optimizers can be swapped"
+            )
+    for name in todo:
         old = optimizers[name]
         groups = [{"params": group["params"], "lr": group["lr"]} for group in old.param_groups]
         new = cls(groups, **optimizer_kwargs)

@@ -401,3 +401,13 @@ def test_a_swap_of_part_of_a_policy_is_refused_before_anything_changes() -> None
         swap_optimizer(model, "td-amsgrad", only=("actor.optimizer",))
     assert type(model.actor.optimizer) is torch.optim.Adam and model.policy.optimizer_class is torch.optim.Adam
     assert swap_optimizer(model, "td-amsgrad", only=("ent_coef_optimizer",)) == ["ent_coef_optimizer"]
+
+
+def test_a_swap_from_rmsprop_is_refused_by_name_with_nothing_changed() -> None:
+    """A2C's default RMSprop has no Adam moments: the error says so (it was the loader's 'lacks
+    betas'), before any optimizer is swapped."""
+    model = make_model("a2c")
+    before = model.policy.optimizer
+    with pytest.raises(ValueError, match="RMSprop, whose state has no Adam moments"):
+        swap_optimizer(model, "td-amsgrad")
+    assert model.policy.optimizer is before and model.policy.optimizer_class is torch.optim.RMSprop
