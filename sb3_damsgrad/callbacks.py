@@ -140,10 +140,11 @@ class VmaxReplacementCallback(BaseCallback):
     def _on_training_end(self) -> None:
         # the agent trained after the last _on_step, and may dump nothing more
         self._record(final=True)
-        if any(key.startswith("damsgrad/") for key in self.logger.name_to_value):
-            self.logger.dump(self.num_timesteps)
+        # off before the last dump: that record already holds the windows dumped at this step
         if self._watcher in self.logger.output_formats:
             self.logger.output_formats.remove(self._watcher)
+        if any(key.startswith("damsgrad/") for key in self.logger.name_to_value):
+            self.logger.dump(self.num_timesteps)
 
     def _on_dump(self, keys: Iterable[str], step: int) -> None:
         for key in keys:

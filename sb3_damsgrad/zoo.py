@@ -69,9 +69,7 @@ def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     folder = resources.files("rl_zoo3").joinpath("hyperparams")
     if algo not in ZOO_ALGOS or not folder.joinpath(f"{algo}.yml").is_file():
         # her.yml is a file there, but no algorithm rl_zoo3 train takes
-        known = sorted(
-            entry.name.removesuffix(".yml") for entry in folder.iterdir() if entry.name.removesuffix(".yml") in ZOO_ALGOS
-        )
+        known = sorted(name for name in ZOO_ALGOS if folder.joinpath(f"{name}.yml").is_file())
         raise ValueError(f"rl_zoo3 has no hyperparameters for algo={algo!r}; it has {', '.join(known)}")
     table = yaml.load(folder.joinpath(f"{algo}.yml").read_text(), Loader=yaml.UnsafeLoader)  # as rl_zoo3 reads it
     source = SOURCE_ENV.get(env_id, env_id)
