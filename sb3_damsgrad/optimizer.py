@@ -555,6 +555,16 @@ def _fused_adam(bucket: _Bucket, grads: list[Tensor], indices: range | list[int]
     torch._fused_adam_(*lists, **hyperparameters)
 
 
+def _loaded_count(value: Any) -> float | None:
+    """A saved ``step`` or ``t_weight`` as a number, or ``None`` unless it is one finite number >= 0
+    (a tensor of one element, as torch saves them, or a Python number, as older torch did)."""
+    if isinstance(value, Tensor):
+        if value.numel() != 1 or value.is_complex() or value.dtype == torch.bool:
+            return None
+        value = value.item()
+    return float(value) if _is_number(value) and 0.0 <= value < math.inf else None
+
+
 _StepFunction = Callable[..., None]
 
 #: implementation paths by name; ``DAmsGrad._path`` picks one per step
@@ -839,12 +849,23 @@ class DAmsGrad(Optimizer):
             contiguous=all(p.is_contiguous() for p in params),
         )
 
+    def state_dict(self) -> dict[str, Any]:
+        """torch's state dict, plus ``steps_taken``: the number of steps, which sets the steps that
+        ``track_every`` counts replacements on, so that a resumed run counts on the same steps.
+
+        :return: the state dict
+        """
+        state_dict = super().state_dict()
+        state_dict["steps_taken"] = self._steps_taken
+        return state_dict
+
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         """Load a DAmsGrad or :class:`torch.optim.Adam` state dict.
 
         From an Adam state dict (with or without ``amsgrad``) the moments carry over, a missing
-        ``max_exp_avg_sq`` starts from ``exp_avg_sq``, and ``beta3`` / ``k_dof`` keep the values
-        this optimizer was built with. The implementation path stays this optimizer's own.
+        ``max_exp_avg_sq`` starts from ``exp_avg_sq``, ``beta3`` / ``k_dof`` keep the values
+        this optimizer was built with, and the count of steps taken (see :meth:`state_dict`) is the
+        largest saved ``step``. The implementation path stays this optimizer's own.
 
         :param state_dict: the state dict
         """
@@ -855,6 +876,7 @@ class DAmsGrad(Optimizer):
             # the last pre-hook: it sees the dict the caller's hooks made, and raises before anything is loaded
             for index, (saved, kept, group) in enumerate(zip(state_dict["param_groups"], own, self.param_groups)):
                 self._check_loadable(index, saved, kept, state_dict["state"], group["params"])
+            loaded["steps_taken"] = self._loaded_steps_taken(state_dict)
             self._drop_cache()
             loaded["groups"] = state_dict["param_groups"]
             loaded["t_weights"] = {
@@ -866,6 +888,7 @@ class DAmsGrad(Optimizer):
         def complete(optimizer: Optimizer) -> None:
             # the first post-hook: the caller's see the state as it will step
             self._complete_loaded(loaded["groups"], own, loaded["t_weights"])
+            self._steps_taken = loaded["steps_taken"]
 
         handles = (
             self.register_load_state_dict_pre_hook(check),
@@ -921,16 +944,38 @@ class DAmsGrad(Optimizer):
         validate_hyperparameters({**kept, **{key: saved[key] for key in _GROUP_KEYS if key in saved}})
         for key, param in zip(saved["params"], params):
             state = states.get(key)
-            lacking = {"exp_avg", "exp_avg_sq", "step"} - state.keys() if state else set()
+            where = f"for parameter {key} of param group {index}"
+            if not state:
+                continue
+            if not isinstance(state, dict):
+                raise RuntimeError(f"state_dict's state {where} is a {type(state).__name__}, not a dict")
+            lacking = {"exp_avg", "exp_avg_sq", "step"} - state.keys()
             if lacking:
-                raise RuntimeError(f"state_dict lacks {sorted(lacking)} for parameter {key} of param group {index}")
+                raise RuntimeError(f"state_dict lacks {sorted(lacking)} {where}")
             for name in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq"):
-                moment = state.get(name) if state else None
-                if isinstance(moment, Tensor) and moment.shape != param.shape:
+                moment = state.get(name, param)
+                if not isinstance(moment, Tensor):
+                    raise RuntimeError(f"state_dict's {name} {where} is a {type(moment).__name__}, not a tensor")
+                if moment.shape != param.shape:
                     raise RuntimeError(
-                        f"state_dict's {name} for parameter {key} of param group {index} has shape "
-                        f"{tuple(moment.shape)}, the parameter {tuple(param.shape)}: it is another model's state"
+                        f"state_dict's {name} {where} has shape {tuple(moment.shape)}, the parameter "
+                        f"{tuple(param.shape)}: it is another model's state"
                     )
+            # DAmsGrad saves t_weight as a tensor; torch saved step as a number before 1.12
+            for name, kinds in (("step", (Tensor, numbers.Real)), ("t_weight", Tensor)):
+                if name in state and (not isinstance(state[name], kinds) or _loaded_count(state[name]) is None):
+                    raise RuntimeError(f"state_dict's {name} {where} is {state[name]!r}: it must be one finite number >= 0")
+
+    @staticmethod
+    def _loaded_steps_taken(state_dict: dict[str, Any]) -> int:
+        """The saved count of steps taken; from a state dict without one (torch Adam's), the largest ``step``."""
+        if "steps_taken" not in state_dict:
+            steps = [_loaded_count(state.get("step")) for state in state_dict["state"].values() if isinstance(state, dict)]
+            return int(max((step for step in steps if step is not None), default=0))
+        steps_taken = state_dict["steps_taken"]
+        if not isinstance(steps_taken, (int, np.integer)) or isinstance(steps_taken, bool) or steps_taken < 0:
+            raise RuntimeError(f"state_dict's steps_taken={steps_taken!r} must be an integer >= 0")
+        return int(steps_taken)
 
     # ------------------------------------------------------------------ the step
     @torch.no_grad()

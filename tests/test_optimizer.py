@@ -157,21 +157,26 @@ def test_save_and_resume_is_bit_exact(path: str, k_dof: float, dtype: torch.dtyp
     stream = gradient_stream(SHAPES, 40, seed=3)
     init = [torch.randn(s).to(dtype) for s in SHAPES]
     straight = [p.clone() for p in init]
-    opt = DAmsGrad(straight, lr=1e-2, beta3=0.99, k_dof=k_dof, **PATHS[path])
-    train(opt, straight, stream)
+    tracking = dict(track_replacements=True, track_every=3)  # counts on steps 0, 3, ...: 27 is the first after 25
+    opt = DAmsGrad(straight, lr=1e-2, beta3=0.99, k_dof=k_dof, **PATHS[path], **tracking)
+    train(opt, straight, stream[:25])
+    opt.replacement_counts(reset=True)
+    train(opt, straight, stream[25:])
 
     first = [p.clone() for p in init]
-    opt1 = DAmsGrad(first, lr=1e-2, beta3=0.99, k_dof=k_dof, **PATHS[path])
+    opt1 = DAmsGrad(first, lr=1e-2, beta3=0.99, k_dof=k_dof, **PATHS[path], **tracking)
     train(opt1, first, stream[:25])
     buffer = io.BytesIO()
     torch.save({"params": first, "optimizer": opt1.state_dict()}, buffer)
     buffer.seek(0)
     saved = torch.load(buffer, weights_only=True)
     resumed = [p.clone() for p in saved["params"]]
-    opt2 = DAmsGrad(resumed, lr=0.5, beta3=0.5, k_dof=7.0, **PATHS[path])  # hyperparameters come from the save
+    opt2 = DAmsGrad(resumed, lr=0.5, beta3=0.5, k_dof=7.0, **PATHS[path], **tracking)  # hyperparameters come from the save
     opt2.load_state_dict(saved["optimizer"])
     assert opt2.param_groups[0]["beta3"] == 0.99 and opt2.param_groups[0]["k_dof"] == k_dof
     train(opt2, resumed, stream[25:])
+    counts = [[(c.replaced, c.total) for c in o.replacement_counts()] for o in (opt, opt2)]
+    assert counts[0] == counts[1] and sum(total for _, total in counts[0]) == 5 * sum(map(math.prod, SHAPES))
     for a, b in zip(straight, resumed):
         assert torch.equal(a, b)
         for key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq", "t_weight", "step"):
@@ -194,6 +199,7 @@ def test_loads_a_torch_adam_state_dict(path: str, amsgrad: bool) -> None:
     group = optimizer.param_groups[0]
     assert group["lr"] == 1e-2 and group["beta3"] == 1.0 and group["k_dof"] == math.inf
     assert "amsgrad" not in group
+    assert optimizer._steps_taken == 20  # Adam saves no count of steps: it is the largest step
     for p in params:
         state, adam_state = optimizer.state[p], adam.state[p]
         assert torch.equal(state["exp_avg"], adam_state["exp_avg"])
@@ -523,6 +529,10 @@ def _with(state_dict: dict, **group: object) -> dict:
     return {**state_dict, "param_groups": [{**state_dict["param_groups"][0], **group}]}
 
 
+def _with_state(state_dict: dict, **state: object) -> dict:
+    return {**state_dict, "state": {0: {**state_dict["state"][0], **state}}}
+
+
 def _trained(optimizer_class: type[torch.optim.Optimizer], **kwargs) -> tuple[torch.Tensor, torch.optim.Optimizer]:
     p = torch.zeros(3, requires_grad=True)
     optimizer = optimizer_class([p], lr=0.1, **kwargs)
@@ -540,6 +550,18 @@ def _trained(optimizer_class: type[torch.optim.Optimizer], **kwargs) -> tuple[to
         (lambda: _trained(torch.optim.AdamW, weight_decay=0.5)[1].state_dict(), "decoupled"),
         (lambda: _with(_trained(DAmsGrad)[1].state_dict(), beta3=2.0), "beta3"),
         (lambda: {**_trained(DAmsGrad)[1].state_dict(), "state": {0: {"step": torch.tensor(2.0)}}}, "lacks"),
+        # what a hand-edited or corrupted file may hold, each refused by name before anything is loaded
+        (lambda: {**_trained(DAmsGrad)[1].state_dict(), "state": {0: 5}}, "state for parameter 0 .* int, not a dict"),
+        (lambda: _with_state(_trained(DAmsGrad)[1].state_dict(), exp_avg=[0.0] * 3), "exp_avg .* list, not a tensor"),
+        (lambda: _with_state(_trained(DAmsGrad)[1].state_dict(), step=torch.tensor(math.nan)), "step .* finite"),
+        (lambda: _with_state(_trained(DAmsGrad)[1].state_dict(), step=torch.tensor(-5.0)), "step .* >= 0"),
+        (lambda: _with_state(_trained(DAmsGrad)[1].state_dict(), step=torch.tensor([2.0, 2.0])), "step .* one finite"),
+        (lambda: _with_state(_trained(DAmsGrad)[1].state_dict(), step="2"), "step"),
+        (lambda: _with_state(_trained(DAmsGrad)[1].state_dict(), t_weight=9.0), "t_weight"),
+        (lambda: _with_state(_trained(DAmsGrad)[1].state_dict(), t_weight=torch.ones(3)), "t_weight"),
+        (lambda: _with_state(_trained(DAmsGrad)[1].state_dict(), t_weight=torch.tensor(math.nan)), "t_weight"),
+        (lambda: {**_trained(DAmsGrad)[1].state_dict(), "steps_taken": -1}, "steps_taken"),
+        (lambda: {**_trained(DAmsGrad)[1].state_dict(), "steps_taken": 2.5}, "steps_taken"),
     ],
 )
 def test_a_refused_state_dict_changes_nothing(make, match: str) -> None:

@@ -82,6 +82,11 @@ def test_learn_save_load_continue(name: str, tmp_path: Path) -> None:
             assert reloaded[attribute].state_dict()["state"].keys() == opt.state_dict()["state"].keys()
         else:
             assert_same_optimizer_state(opt, reloaded[attribute])
+    if ENTROPY in reloaded:
+        swap_optimizer(loaded, "td-amsgrad", only=ENTROPY, beta3=0.999)
+    # track_every samples the steps counted from the first: a resumed agent samples the same ones
+    steps_taken = {attribute: opt._steps_taken for attribute, opt in optimizers.items()}
+    assert {attribute: opt._steps_taken for attribute, opt in agent_optimizers(loaded).items()} == steps_taken
 
     steps = loaded.num_timesteps
     fresh = [SwapOptimizerCallback("td-amsgrad", optimizer_kwargs=dict(beta3=0.999)), VmaxReplacementCallback(log_freq=32)]
