@@ -13,7 +13,7 @@ import torch
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.save_util import recursive_getattr, recursive_setattr
 
-from sb3_damsgrad.optimizer import DAmsGrad
+from sb3_damsgrad.optimizer import DAmsGrad, validate_flag
 from sb3_damsgrad.presets import preset
 
 __all__ = [
@@ -51,21 +51,28 @@ def optimizer_label(attribute: str) -> str:
     return attribute.removesuffix(".optimizer").removesuffix("_optimizer")
 
 
-def resolve_optimizer(optimizer_class: type[torch.optim.Optimizer] | str) -> type[torch.optim.Optimizer]:
-    """An optimizer class, given as itself or as a preset name such as ``"td-amsgrad"``.
+def resolve_optimizer(optimizer_class: type[DAmsGrad] | str) -> type[DAmsGrad]:
+    """A DAmsGrad class, given as itself or as a preset name such as ``"td-amsgrad"``.
 
-    :param optimizer_class: a :class:`torch.optim.Optimizer` subclass or a preset name
+    Only DAmsGrad classes: they take the Adam moments a swap carries over and drop Adam's own
+    hyperparameters, where another class (SGD, RMSprop, even torch Adam) would take a state it
+    cannot step with, or keep ``beta3`` / ``k_dof`` unused. The preset ``"adam"`` is torch's Adam.
+
+    :param optimizer_class: a :class:`DAmsGrad` subclass or a preset name
     """
     if isinstance(optimizer_class, str):
         return preset(optimizer_class)
-    if not (isinstance(optimizer_class, type) and issubclass(optimizer_class, torch.optim.Optimizer)):
-        raise ValueError(f"optimizer_class={optimizer_class!r} is neither a torch optimizer class nor a preset name")
+    if not (isinstance(optimizer_class, type) and issubclass(optimizer_class, DAmsGrad)):
+        raise ValueError(
+            f"optimizer_class={getattr(optimizer_class, '__name__', optimizer_class)!r} is neither a DAmsGrad class nor "
+            "a preset name: an agent's optimizers swap to DAmsGrad variants only (for torch's Adam, the preset 'adam')"
+        )
     return optimizer_class
 
 
 def swap_optimizer(
     model: BaseAlgorithm,
-    optimizer_class: type[torch.optim.Optimizer] | str = "td-amsgrad",
+    optimizer_class: type[DAmsGrad] | str = "td-amsgrad",
     *,
     include_entropy: bool = True,
     only: str | tuple[str, ...] | None = None,
@@ -85,7 +92,7 @@ def swap_optimizer(
 
     :param model: any SB3 or sb3-contrib algorithm whose optimizers are torch Adam or DAmsGrad (A2C's
         default RMSprop, whose state has no Adam moments, is refused)
-    :param optimizer_class: an optimizer class or a preset name such as ``"td-amsgrad"``
+    :param optimizer_class: a :class:`DAmsGrad` class or a preset name such as ``"td-amsgrad"``
     :param include_entropy: also swap ``ent_coef_optimizer`` where the agent has one
     :param only: swap only these attributes (e.g. ``("ent_coef_optimizer",)``, or one as a string); default all
     :param optimizer_kwargs: hyperparameters of the new optimizer (e.g. ``beta3``, ``k_dof``);
@@ -93,6 +100,7 @@ def swap_optimizer(
     :return: the attribute paths of the optimizers that were swapped
     """
     check_swap_kwargs(optimizer_kwargs)
+    include_entropy = validate_flag("include_entropy", include_entropy)
     if isinstance(only, str):
         only = (only,)
     cls = resolve_optimizer(optimizer_class)

@@ -7,6 +7,7 @@ import warnings
 from collections.abc import Callable, Iterable
 from typing import Any
 
+import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import KVWriter
@@ -19,7 +20,7 @@ from sb3_damsgrad.agents import (
     resolve_optimizer,
     swap_optimizer,
 )
-from sb3_damsgrad.optimizer import DAmsGrad, validate_track_every
+from sb3_damsgrad.optimizer import DAmsGrad, validate_flag, validate_track_every
 
 __all__ = ["POLICY_OPTIMIZER", "SwapOptimizerCallback", "VmaxReplacementCallback"]
 
@@ -79,12 +80,12 @@ class VmaxReplacementCallback(BaseCallback):
         self, log_freq: int = 1000, track_every: int = 10, per_layer: bool = False, diagnostics: bool = True, verbose: int = 0
     ) -> None:
         super().__init__(verbose)
-        if log_freq < 1:
-            raise ValueError(f"log_freq={log_freq} must be >= 1")
-        self.log_freq = log_freq
+        if not isinstance(log_freq, (int, np.integer)) or isinstance(log_freq, bool) or log_freq < 1:
+            raise ValueError(f"Invalid log_freq={log_freq!r}: it must be an integer >= 1")
+        self.log_freq = int(log_freq)
         self.track_every = validate_track_every(track_every)  # as the optimizer will check it
-        self.per_layer = per_layer
-        self.diagnostics = diagnostics
+        self.per_layer = validate_flag("per_layer", per_layer)
+        self.diagnostics = validate_flag("diagnostics", diagnostics)
         self.optimizers: dict[str, DAmsGrad] = {}
         self._param_names: dict[int, str] = {}
         self._last_record = 0
@@ -252,8 +253,8 @@ class SwapOptimizerCallback(BaseCallback):
     ``rl_zoo3 train -optimize`` trial, which samples them (:mod:`sb3_damsgrad.tuning`). An optimizer
     that already has the requested class is left alone, so a resumed run keeps its state.
 
-    :param optimizer: preset name (``td-amsgrad``, ``t-amsgrad``, ...) or class of the new
-        optimizer, or ``"policy"``
+    :param optimizer: preset name (``td-amsgrad``, ``t-amsgrad``, ...) or :class:`DAmsGrad` class of
+        the new optimizer, or ``"policy"``
     :param only: attribute paths to swap (or one, as a string); default ``[ent_coef_optimizer]``
     :param optimizer_kwargs: hyperparameters of the new optimizer (with ``"policy"``: they win over
         the policy's)
@@ -262,7 +263,7 @@ class SwapOptimizerCallback(BaseCallback):
 
     def __init__(
         self,
-        optimizer: str | type[torch.optim.Optimizer] = "td-amsgrad",
+        optimizer: str | type[DAmsGrad] = "td-amsgrad",
         only: str | list[str] | tuple[str, ...] = (ENTROPY_OPTIMIZER,),
         optimizer_kwargs: dict[str, Any] | None = None,
         verbose: int = 0,
@@ -271,14 +272,20 @@ class SwapOptimizerCallback(BaseCallback):
         self.optimizer = optimizer
         # a misspelt name fails here, not when training starts; the policy's optimizer is known only then
         self.optimizer_class = None if optimizer == POLICY_OPTIMIZER else resolve_optimizer(optimizer)
-        self.only = (only,) if isinstance(only, str) else tuple(only)
+        if isinstance(only, str):
+            only = (only,)
+        if not isinstance(only, (list, tuple)) or not all(isinstance(name, str) for name in only):
+            raise ValueError(f"Invalid only={only!r}: it must be an attribute path or a list of them")
+        self.only = tuple(only)
+        if optimizer_kwargs is not None and not isinstance(optimizer_kwargs, dict):
+            raise ValueError(f"Invalid optimizer_kwargs={optimizer_kwargs!r}: it must be a dict")
         self.optimizer_kwargs = dict(optimizer_kwargs or {})
         check_swap_kwargs(self.optimizer_kwargs)
+        # bad hyperparameters fail here too, as the optimizer (the policy's is a DAmsGrad) would refuse them
+        (self.optimizer_class or DAmsGrad)([torch.zeros(1)], **self.optimizer_kwargs)
         self.swapped: list[str] = []
 
-    def _policy_optimizer(
-        self, optimizers: dict[str, torch.optim.Optimizer]
-    ) -> tuple[type[torch.optim.Optimizer], dict[str, Any]]:
+    def _policy_optimizer(self, optimizers: dict[str, torch.optim.Optimizer]) -> tuple[type[DAmsGrad], dict[str, Any]]:
         """The class of the policy's optimizer and its own hyperparameters, under this callback's ``optimizer_kwargs``."""
         policy = self.model.policy
         cls = policy.optimizer_class

@@ -41,6 +41,7 @@ __all__ = [
     "IMPLEMENTATIONS",
     "DAmsGrad",
     "ReplacementCount",
+    "validate_flag",
     "validate_hyperparameters",
     "validate_learning",
     "validate_track_every",
@@ -64,8 +65,8 @@ def validate_hyperparameters(group: dict[str, Any]) -> None:
     """
     lr = group["lr"]
     if isinstance(lr, Tensor):
-        if lr.numel() != 1:
-            raise ValueError("lr as a Tensor must have one element")
+        if lr.numel() != 1 or not lr.is_floating_point():
+            raise ValueError(f"Invalid learning rate lr={lr!r}: as a Tensor it must be one floating point element")
         lr = float(lr)
     if not _is_number(lr) or not 0.0 <= lr < math.inf:
         raise ValueError(f"Invalid learning rate lr={group['lr']!r}: it must be finite and >= 0")
@@ -93,6 +94,23 @@ def validate_hyperparameters(group: dict[str, Any]) -> None:
             f"Invalid param group key {key}={group[key]!r}: it is torch.optim.Adam's, which DAmsGrad does not "
             "take (beta3 sets the AMSGrad end; there is no maximize, capturable, differentiable or AdamW decay)"
         )
+
+
+def _check_k_dof_fits(k_dof: float, params: list[Tensor]) -> None:
+    """Raise a ``ValueError`` if ``k_dof`` times a tensor's size overflows the dtype t-Adam's weight
+    is computed in (the weight would be NaN); ``math.inf`` is the limit such a ``k_dof`` approaches."""
+    if math.isinf(k_dof):
+        return
+    for p in params:
+        if not p.is_floating_point():
+            continue
+        dtype = _accumulation_dtype(p.dtype)
+        largest = torch.finfo(dtype).max
+        if max(p.numel(), 1) * (k_dof + 1.0) > largest:
+            raise ValueError(
+                f"Invalid k_dof={k_dof!r}: t-Adam's weight needs k_dof * numel, which for a parameter of "
+                f"{p.numel()} elements exceeds {largest:.3g}, the largest {dtype} number (math.inf gives the usual momentum)"
+            )
 
 
 def _validate_betas(betas: Any) -> None:
@@ -124,6 +142,18 @@ def validate_track_every(track_every: Any) -> int:
     if not isinstance(track_every, (int, np.integer)) or isinstance(track_every, bool) or track_every < 1:
         raise ValueError(f"Invalid track_every={track_every!r}: it must be an integer >= 1")
     return int(track_every)
+
+
+def validate_flag(name: str, value: Any) -> bool:
+    """``value`` as a bool, or a ``ValueError`` naming ``name`` unless it is one (a string such as
+    ``"no"`` would otherwise count as true).
+
+    :param name: the argument's name, for the message
+    :param value: the argument
+    """
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"Invalid {name}={value!r}: it must be True or False")
+    return bool(value)
 
 
 @dataclass
@@ -670,6 +700,15 @@ class DAmsGrad(Optimizer):
             self._drop_cache()
 
     @property
+    def track_replacements(self) -> bool:
+        """Whether replacements are counted (see :class:`DAmsGrad`)."""
+        return self._track_replacements
+
+    @track_replacements.setter
+    def track_replacements(self, value: bool) -> None:
+        self._track_replacements = validate_flag("track_replacements", value)
+
+    @property
     def track_every(self) -> int:
         """Replacements are counted on every this many steps (see :class:`DAmsGrad`)."""
         return self._track_every
@@ -692,11 +731,15 @@ class DAmsGrad(Optimizer):
             group["k_dof"],
             group["foreach"],
             group["fused"],
+            # a key added (one of Adam's own), a parameter appended
+            len(group),
+            len(group["params"]),
         )
         if self._validated.get(index) == key:
             return
         try:
             validate_hyperparameters(group)
+            _check_k_dof_fits(group["k_dof"], group["params"])
         except ValueError as error:
             raise ValueError(f"param group {index}: {error}") from None
         self._validated[index] = key
@@ -724,10 +767,10 @@ class DAmsGrad(Optimizer):
     def __setstate__(self, state: dict[str, Any]) -> None:
         # torch's load_state_dict comes through here too, on a live optimizer whose counts must survive
         super().__setstate__(state)
-        self.__dict__.setdefault("track_replacements", False)
-        if "track_every" in self.__dict__:  # from __getstate__: the property checks it
-            self.track_every = self.__dict__.pop("track_every")
-        self.__dict__.setdefault("_track_every", 1)
+        for name, default in (("track_replacements", False), ("track_every", 1)):
+            if name in self.__dict__:  # from __getstate__: the property checks it
+                setattr(self, name, self.__dict__.pop(name))
+            self.__dict__.setdefault(f"_{name}", default)
         self.__dict__.setdefault("_validated", {})
         self.__dict__.setdefault("_steps_taken", 0)
         self.__dict__.setdefault("_counters", {})

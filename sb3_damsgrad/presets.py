@@ -108,7 +108,7 @@ def preset(name: str) -> type[DAmsGrad]:
 
     :param name: one of ``adam``, ``amsgrad``, ``d-amsgrad``, ``t-adam``, ``t-amsgrad``, ``td-amsgrad``
     """
-    key = name.strip().lower().replace("_", "-")
+    key = name.strip().lower().replace("_", "-") if isinstance(name, str) else None
     if key not in PRESETS:
         raise ValueError(f"Unknown optimizer variant name={name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[key]

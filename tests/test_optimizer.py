@@ -270,6 +270,9 @@ def test_parameters_without_grad_stay_and_closure_returns_loss(path: str) -> Non
         (dict(lr=math.inf), "lr"),
         (dict(eps=math.inf), "eps"),
         (dict(weight_decay=math.inf), "weight_decay"),
+        (dict(lr=torch.tensor(True)), "lr"),
+        (dict(lr=torch.tensor(1)), "lr"),
+        (dict(lr=torch.tensor([1e-3, 1e-3])), "lr"),
     ],
 )
 def test_bad_hyperparameters_raise_value_error_naming_them(kwargs: dict, name: str) -> None:
@@ -331,8 +334,9 @@ def test_presets_by_class_and_name() -> None:
     # "t-Adam is beta3 = beta2" holds whatever betas are given; explicit arguments win
     assert TAdam([torch.zeros(1, requires_grad=True)], betas=(0.9, 0.99)).param_groups[0]["beta3"] == 0.99
     assert TdAmsGrad([torch.zeros(1, requires_grad=True)], beta3=0.9, k_dof=2).param_groups[0]["k_dof"] == 2.0
-    with pytest.raises(ValueError, match="name"):
-        preset("sgd")
+    for name in ("sgd", 3, None):
+        with pytest.raises(ValueError, match=f"name={name!r}"):
+            preset(name)  # type: ignore[arg-type]
 
 
 def test_replacement_counting_is_off_until_switched_on() -> None:
@@ -346,6 +350,14 @@ def test_replacement_counting_is_off_until_switched_on() -> None:
     optimizer.step()
     assert optimizer.replacement_rate() == 1.0  # only the tracked step counts
     assert math.isnan(optimizer.replacement_rate())
+    for flag in ("no", 1, None):  # "no" would count as true
+        with pytest.raises(ValueError, match=f"track_replacements={flag!r}"):
+            optimizer.track_replacements = flag  # type: ignore[assignment]
+        with pytest.raises(ValueError, match="track_replacements"):
+            DAmsGrad([p], track_replacements=flag)  # type: ignore[arg-type]
+    assert optimizer.track_replacements is True
+    optimizer.track_replacements = np.bool_(False)  # type: ignore[assignment]
+    assert optimizer.track_replacements is False
 
 
 def test_mixed_devices_and_dtypes_in_one_group(path: str) -> None:
@@ -649,6 +661,8 @@ def test_an_outlier_costs_every_path_the_same_precision(
         ("betas", (0.9, 1.5), "betas"),
         ("beta3", 2.0, "beta3"),
         ("k_dof", 0.0, "k_dof"),
+        # 2 elements times 3e38 overflow float32: t-Adam's weight would be NaN
+        ("k_dof", 3e38, "k_dof * numel, which for a parameter of 2 elements exceeds 3.4e+38"),
         ("weight_decay", -1.0, "weight_decay"),
         ("foreach", "no", "foreach"),
         ("fused", True, "foreach=True and fused=True"),
@@ -911,6 +925,14 @@ def test_a_param_group_with_an_adam_only_key_is_refused(key: str) -> None:
     with pytest.raises(ValueError, match=key):
         optimizer.add_param_group(dict(params=[torch.zeros(2, requires_grad=True)], **{key: False}))
     assert len(optimizer.param_groups) == 1
+    # and so is one put into a group after its first step (maximize=True went on descending)
+    p.grad = torch.ones(3)
+    optimizer.step()
+    before = p.clone()
+    optimizer.param_groups[0][key] = True
+    with pytest.raises(ValueError, match=f"param group 0: .*{key}"):
+        optimizer.step()
+    assert torch.equal(p, before)
 
 
 def test_load_state_dict_hooks_see_and_shape_what_is_loaded() -> None:

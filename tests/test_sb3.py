@@ -125,6 +125,44 @@ def test_swap_callback_names_a_misspelt_optimizer_or_attribute() -> None:
         SwapOptimizerCallback(3)  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize(
+    ("make", "match"),
+    [
+        (lambda: SwapOptimizerCallback(torch.optim.SGD), "optimizer_class='SGD' is neither a DAmsGrad class"),
+        (lambda: SwapOptimizerCallback(torch.optim.Adam), "for torch's Adam, the preset 'adam'"),
+        (lambda: SwapOptimizerCallback(None), "optimizer_class=None"),  # type: ignore[arg-type]
+        (lambda: SwapOptimizerCallback(only=None), "only=None"),  # type: ignore[arg-type]
+        (lambda: SwapOptimizerCallback(optimizer_kwargs="beta3"), "optimizer_kwargs='beta3'"),  # type: ignore[arg-type]
+        (lambda: SwapOptimizerCallback(optimizer_kwargs=dict(beta3=2.0)), "beta3=2.0"),
+        (lambda: SwapOptimizerCallback("policy", optimizer_kwargs=dict(k_dof=-1)), "k_dof=-1"),
+        (lambda: SwapOptimizerCallback(optimizer_kwargs=dict(foo=1)), "foo"),
+        (lambda: VmaxReplacementCallback(log_freq=math.nan), "log_freq=nan"),
+        (lambda: VmaxReplacementCallback(log_freq=1.5), "log_freq=1.5"),
+        (lambda: VmaxReplacementCallback(log_freq=True), "log_freq=True"),
+        (lambda: VmaxReplacementCallback(log_freq="100"), "log_freq='100'"),  # type: ignore[arg-type]
+        (lambda: VmaxReplacementCallback(per_layer="no"), "per_layer='no'"),  # type: ignore[arg-type]
+        (lambda: VmaxReplacementCallback(diagnostics="no"), "diagnostics='no'"),  # type: ignore[arg-type]
+    ],
+)
+def test_callback_arguments_are_refused_by_name_when_built(make: Any, match: str) -> None:
+    """What would fail only inside model.learn, or count as true ("no"), fails when the callback is built."""
+    with pytest.raises((ValueError, TypeError), match=match):
+        make()
+
+
+def test_a_swap_to_a_class_that_cannot_take_the_moments_changes_nothing() -> None:
+    """SGD would hold Adam's groups and fail at the next update (KeyError 'momentum'); torch Adam would
+    keep beta3 and k_dof unused: both are refused before the agent changes."""
+    model = make_model("sac", optimizer_class=TdAmsGrad)
+    before = dict(agent_optimizers(model))
+    for cls in (torch.optim.SGD, torch.optim.Adam, torch.optim.RMSprop):
+        with pytest.raises(ValueError, match="is neither a DAmsGrad class"):
+            swap_optimizer(model, cls)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="include_entropy='no'"):
+        swap_optimizer(model, "td-amsgrad", include_entropy="no")  # type: ignore[arg-type]
+    assert agent_optimizers(model) == before and model.policy.optimizer_class is TdAmsGrad
+
+
 def test_swap_callback_takes_a_class_or_follows_the_policy() -> None:
     model = make_model("sac", optimizer_class=TdAmsGrad, optimizer_kwargs=dict(beta3=0.9995))
     callback = SwapOptimizerCallback(DAmsGrad, optimizer_kwargs=dict(k_dof=3.0))
