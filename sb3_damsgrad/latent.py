@@ -25,7 +25,7 @@ On held-out trajectories it reports, as the paper's Fig. 4, the prediction error
   (states are standardized, so 1 is the error of predicting the mean);
 - ``state_Tstep``: roll the latent dynamics out ``T`` steps from the encoding of the first state only
   (the paper rolls out whole trajectories; here each held-out trajectory is cut into windows of
-  ``T + 1`` states, by default ``T = 10``, half a tripod cycle: further out, the phase noise of the
+  ``T + 1`` states, by default ``T = 10``, 0.5 s, 0.8 of a tripod cycle: further out, the phase noise of the
   data makes every model's prediction as bad as a guess);
 - ``latent_1step`` and ``latent_Tstep``: the same in latent space, against the encoder's mean of each
   state, divided by the variance of those latents (the latent's scale is the model's own choice;
@@ -201,8 +201,8 @@ class Config:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
         for name in ("kl_weight", "latent_weight"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 0")
+            if not 0 <= getattr(self, name) < math.inf:
+                raise ValueError(f"{name}={getattr(self, name)} must be finite and >= 0")
         validate_learning(self.lr, self.betas)
         # train() evaluates only where a logged window ends: any other eval_every would be skipped there
         if self.eval_every % self.log_every != 0:
@@ -565,6 +565,7 @@ def report(
     improvement: pd.DataFrame,
     runs: pd.DataFrame,
     command_line: str = "",
+    versions: str = "",
 ) -> str:
     """The markdown report: setup, versions, updates next to each ``beta3`` timescale, the two tables.
 
@@ -575,13 +576,14 @@ def report(
     :param improvement: see :func:`improvement_table`
     :param runs: see :func:`run_all`
     :param command_line: the command that produced the results, for the record
+    :param versions: the software the results were produced with (:func:`software_versions`); by
+        default this process's
     """
     data = config.data
-    versions = ", ".join(f"{name} {version(name)}" for name in ("torch", "rliable", "sb3-damsgrad"))
     lines = [
         "# Latent dynamics of hexapod walking (the paper's q-VAE experiment, on CPG data made at run time)\n",
         *([f"Command: `{command_line}`\n"] if command_line else []),
-        f"Versions: {versions}, Python {platform.python_version()}; {platform.machine()} CPU. "
+        f"Versions: {versions or software_versions()}. "
         f"{len(runs)} runs, {runs['wall_s'].sum() / 60:.1f} min of training in all "
         f"({runs['wall_s'].median():.0f} s per run, median).\n",
         f"Data: {data.train_trajectories} training and {data.test_trajectories} held-out trajectories of "
@@ -706,7 +708,8 @@ def run(
     :param reps: bootstrap replications of the CIs
     :param command_line: the command, written into the report
     :param report_only: train nothing; read the runs from ``runs.csv`` and ``curves.csv`` in
-        ``output_dir`` (written by an earlier run with the same variants and seeds)
+        ``output_dir`` (written by an earlier run with the same variants and seeds); the report
+        keeps the command and versions the runs were trained with, from ``config.json``
     :return: the markdown report
     """
     config = Config() if config is None else config
@@ -714,21 +717,32 @@ def run(
     parsed = [v if isinstance(v, Variant) else parse_variant(v) for v in variants]
     output = Path(output_dir)
     output.mkdir(parents=True, exist_ok=True)
+    versions = software_versions()
     if report_only:
         runs, curves = saved_runs(output, parsed, seeds, config)
+        # results kept before config.json held them: this process's command and versions
+        saved = json.loads((output / CONFIG_FILE).read_text()) if (output / CONFIG_FILE).exists() else {}
+        command_line, versions = saved.get("command", command_line), saved.get("versions", versions)
     else:
         runs, curves = run_all(parsed, seeds, config, jobs=jobs, progress=progress)
         runs.to_csv(output / "runs.csv", index=False)
         curves.to_csv(output / "curves.csv", index=False)
-        (output / CONFIG_FILE).write_text(json.dumps(_settings(config), indent=2) + "\n")
+        provenance = {"command": command_line, "versions": versions}
+        (output / CONFIG_FILE).write_text(json.dumps({**_settings(config), **provenance}, indent=2) + "\n")
     summary = summary_table(runs, parsed, reps)
     summary.to_csv(output / "summary.csv", index=False)
     improvement = improvement_table(runs, reps=reps)
     improvement.to_csv(output / "probability_of_improvement.csv", index=False)
     plot(runs, curves, summary, parsed, output / "latent.png")
-    text = report(parsed, seeds, config, summary, improvement, runs, command_line)
+    text = report(parsed, seeds, config, summary, improvement, runs, command_line, versions)
     (output / "latent.md").write_text(text)
     return text
+
+
+def software_versions() -> str:
+    """The versions of torch, rliable, this package and Python, and the machine, as the report states them."""
+    packages = ", ".join(f"{name} {version(name)}" for name in ("torch", "rliable", "sb3-damsgrad"))
+    return f"{packages}, Python {platform.python_version()}; {platform.machine()} CPU"
 
 
 def _settings(config: Config) -> dict[str, Any]:
@@ -854,7 +868,8 @@ def main(args: argparse.Namespace) -> int:
     for beta3 in args.beta3:
         if beta3 <= config.betas[1]:
             print(f"note: beta3={beta3:g} <= beta2={config.betas[1]:g} makes td-AmsGrad t-Adam")
-    # the report names the command that trained the runs, also when --report-only rewrites it
+    # the report names the command that trained the runs: --report-only keeps the one saved with them,
+    # or (results from before config.json held it) takes this one without --report-only
     trained_by = [arg for arg in sys.argv[1:] if arg != "--report-only"]
     command_line = shlex.join(["sb3-damsgrad", *trained_by]) if sys.argv[1:2] == ["latent"] else ""
     threads = torch.get_num_threads()

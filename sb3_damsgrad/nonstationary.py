@@ -216,22 +216,34 @@ def _weighted_mean(frame: pd.DataFrame, column: str) -> float:
     return float(np.average(frame[column], weights=frame["updates"]))
 
 
+def end_updates(config: Config) -> int:
+    """The updates at the end of each phase that the ``*_end`` columns of :func:`summarize` cover:
+    the logged windows that end in the phase's last tenth (at least one window).
+
+    :param config: the problem and schedule of the runs
+    """
+    tenth = max(config.log_every, config.steps_per_phase // 10)
+    # windows end every log_every updates into the phase, and at its end
+    first = (config.steps_per_phase - tenth) // config.log_every * config.log_every
+    return config.steps_per_phase - first
+
+
 def summarize(curves: pd.DataFrame, config: Config) -> pd.DataFrame:
     """Normalized loss (loss / scale^2, as in ``curves.csv``) and replacement rate per variant and
     phase, averaged over seeds.
 
-    ``*_end`` columns cover the last tenth of the phase (at least one window): where the phase
-    ended up, rather than how it got there.
+    ``*_end`` columns cover the windows that end in the last tenth of the phase (at least one
+    window; :func:`end_updates` counts their updates): where the phase ended up, rather than how it
+    got there.
 
     :param curves: the windows of every run (see :func:`train`)
     :param config: the problem and schedule of the runs
     :return: one row per variant and phase, with the mean and the standard deviation over seeds
     """
-    end_length = max(config.log_every, config.steps_per_phase // 10)
     per_run = []
     for (variant, seed, phase), windows in curves.groupby(["variant", "seed", "phase"], sort=False):
         last_step = windows["step"].max()
-        end = windows[windows["step"] > last_step - end_length]
+        end = windows[windows["step"] > last_step - end_updates(config)]
         per_run.append(
             {
                 "variant": variant,
@@ -271,7 +283,7 @@ def runs_table(variants: Sequence[Variant], seeds: Sequence[int], config: Config
 
 
 def phase_table(summary: pd.DataFrame, config: Config, quantity: str) -> pd.DataFrame:
-    """A variant-by-phase table of ``"<mean over the phase> / <mean over its last tenth>"``.
+    """A variant-by-phase table of ``"<mean over the phase> / <mean over its end>"`` (see :func:`end_updates`).
 
     :param summary: see :func:`summarize`
     :param config: the problem and schedule
@@ -308,9 +320,9 @@ def report(variants: Sequence[Variant], seeds: Sequence[int], config: Config, su
         "d-AmsGrad forgets v_max on the timescale 1/(1-beta3): where that timescale is much longer than the "
         "updates after a drop of the scale, d-AmsGrad behaves like AMSGrad within this run.\n",
         markdown_table(runs_table(variants, seeds, config)),
-        "## Normalized loss per phase (mean over seeds): whole phase / last tenth of the phase\n",
+        f"## Normalized loss per phase (mean over seeds): whole phase / its last {end_updates(config)} updates\n",
         markdown_table(phase_table(summary, config, "normalized_loss")),
-        "## v_max replacement rate per phase (mean over seeds): whole phase / last tenth of the phase\n",
+        f"## v_max replacement rate per phase (mean over seeds): whole phase / its last {end_updates(config)} updates\n",
         markdown_table(phase_table(summary, config, "rate")),
     ]
     return "\n".join(lines)

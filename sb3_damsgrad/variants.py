@@ -214,7 +214,9 @@ def expand_variants(
     for variant in [*(parse_variant(name) for name in names), *swept]:
         own = None if variant.preset == TORCH_ADAM else Variant(variant.preset, variant.preset).hyperparameters(betas)[0]
         same_as_preset = variant.beta3 is None or variant.beta3 == own
-        variants.setdefault((variant.preset, None if same_as_preset else variant.beta3), variant)
+        # under the preset's own name, which the reports look the proposal up by
+        plain = Variant(variant.preset, variant.preset) if same_as_preset else variant
+        variants.setdefault((variant.preset, None if same_as_preset else variant.beta3), plain)
     return list(variants.values())
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -129,6 +131,14 @@ def test_report_only_rewrites_the_report_from_the_saved_runs(
     assert main([*TINY, "--lr", "0.1", "--output-dir", str(output), "--report-only"]) == 2
     assert "were trained with lr=0.0003, not 0.1" in capsys.readouterr().err
     assert main([*TINY, "--output-dir", str(output), "--report-only"]) == 0
+    assert (output / "latent.md").read_text() == (tiny_run / "latent.md").read_text()
+    # the report keeps the command and versions the runs were trained with, not this process's
+    saved = json.loads((output / "config.json").read_text())
+    provenance = {"command": "sb3-damsgrad latent --jobs 2", "versions": "torch 0.0"}
+    (output / "config.json").write_text(json.dumps({**saved, **provenance}))
+    assert main([*TINY, "--output-dir", str(output), "--report-only", "--no-progress"]) == 0
+    text = (output / "latent.md").read_text()
+    assert "Command: `sb3-damsgrad latent --jobs 2`" in text and "Versions: torch 0.0. " in text
 
 
 def test_paired_differences_see_what_the_independent_bootstrap_cannot() -> None:
@@ -243,6 +253,8 @@ def test_config_validation() -> None:
         Config(updates=0)
     with pytest.raises(ValueError, match="kl_weight"):
         Config(kl_weight=-1.0)
+    with pytest.raises(ValueError, match="latent_weight=inf must be finite"):
+        Config(latent_weight=math.inf)
     with pytest.raises(ValueError, match="length"):
         DataConfig(length=1)
     with pytest.raises(ValueError, match="dt"):

@@ -222,7 +222,9 @@ def test_a_swept_beta3_merges_with_a_preset_only_where_it_is_that_preset() -> No
     names = lambda variants: [v.name for v in variants]  # noqa: E731
     # d-AmsGrad's and td-AmsGrad's own beta3 is 0.99999: the sweep adds nothing new
     named = ["td-amsgrad", "d-amsgrad(beta3=0.99999)"]
-    assert names(expand_variants(named, [0.99999])) == named
+    # each under its preset's name, by which the reports find the proposal (its tables went missing)
+    assert names(expand_variants(named, [0.99999])) == ["td-amsgrad", "d-amsgrad"]
+    assert names(expand_variants(["t-adam", "td-amsgrad(beta3=0.99999)"], [])) == ["t-adam", "td-amsgrad"]
     # the Adam presets' beta3 is their beta2: an explicit beta3 is that preset only at the runs' --betas
     assert names(expand_variants(["t-adam", "t-adam(beta3=0.999)"], [])) == ["t-adam"]
     at_099 = expand_variants(["t-adam", "t-adam(beta3=0.999)"], [], betas=(0.9, 0.99))
@@ -278,3 +280,20 @@ def test_the_runs_betas_decide_an_adam_presets_own_beta3(module: str, monkeypatc
             ]
         )
     assert seen[0] == "t-adam" and "t-adam(beta3=0.99)" not in seen
+
+
+def test_the_end_of_a_phase_is_reported_as_the_updates_it_covers() -> None:
+    """The *_end columns cover the windows ending in a phase's last tenth, at least one: the report
+    says how many updates that is (it said "last tenth" where one window of 20 was a third of 60)."""
+    assert nonstationary.end_updates(Config()) == 150  # 1250 updates in windows of 50: the last 3 windows
+    assert nonstationary.end_updates(Config(steps_per_phase=60, log_every=20)) == 20
+    # windows of 50, 50, 30: those ending after update 80 (130 - one window of 50) cover 80 updates
+    assert nonstationary.end_updates(Config(steps_per_phase=130, log_every=50)) == 80
+    config = Config(steps_per_phase=60, log_every=20, scales=(1.0,))
+    curves = pd.DataFrame(
+        dict(variant="adam", seed=0, step=[20, 40, 60], updates=20, phase=0, scale=1.0,
+             loss=[3.0, 2.0, 1.0], normalized_loss=[3.0, 2.0, 1.0], replacement_rate=0.5)
+    )  # fmt: skip
+    summary = nonstationary.summarize(curves, config)
+    assert summary["normalized_loss_end_mean"].tolist() == [1.0]
+    assert "whole phase / its last 20 updates" in nonstationary.report([parse_variant("adam")], [0], config, summary)

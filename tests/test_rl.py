@@ -37,7 +37,8 @@ def test_variants_parse_presets_beta3_and_torch_adam() -> None:
         "adam(beta3=0.99)",
     ]
     named = ["t-adam", "t-adam(beta3=0.999)", "adam(beta3=0.99)"]
-    assert [v.name for v in expand_variants(named, betas=(0.9, 0.99))] == ["t-adam", "t-adam(beta3=0.999)", "adam(beta3=0.99)"]
+    # at beta2 = 0.99, adam(beta3=0.99) is the adam preset, and named so
+    assert [v.name for v in expand_variants(named, betas=(0.9, 0.99))] == ["t-adam", "t-adam(beta3=0.999)", "adam"]
     with pytest.raises(ValueError, match="name"):
         parse_variant("sgd")
     with pytest.raises(ValueError, match="beta3"):
