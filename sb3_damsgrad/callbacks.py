@@ -26,6 +26,12 @@ __all__ = ["POLICY_OPTIMIZER", "SwapOptimizerCallback", "VmaxReplacementCallback
 
 #: ``SwapOptimizerCallback(optimizer=...)``: the class and d-AmsGrad hyperparameters of the policy's optimizer
 POLICY_OPTIMIZER = "policy"
+#: why an agent built from a YAML that names a DAmsGrad may have none: the two ways rl_zoo3 drops it
+_NO_DAMSGRAD_CAUSES = (
+    "Under rl_zoo3 train -optimize, add --gym-packages sb3_damsgrad.tuning: rl_zoo3's samplers replace the "
+    "YAML's policy_kwargs, and with them the optimizer; rl_zoo3 -i continues a loaded agent with the optimizer "
+    "it was saved with"
+)
 #: the hyperparameters d-AmsGrad adds to Adam's; ``"policy"`` copies these (lr, betas and eps stay SB3's)
 DAMSGRAD_OWN = ("beta3", "k_dof")
 
@@ -131,7 +137,7 @@ class VmaxReplacementCallback(BaseCallback):
                 found = {name: type(opt).__name__ for name, opt in agent_optimizers(self.model).items()}
                 warnings.warn(
                     f"VmaxReplacementCallback: this {type(self.model).__name__} has no DAmsGrad ({found}), so it "
-                    "records nothing; rl_zoo3 -i continues a loaded agent with the optimizer it was saved with",
+                    f"records nothing. {_NO_DAMSGRAD_CAUSES}",
                     stacklevel=2,
                 )
         if self.num_timesteps - self._last_record >= self.log_freq:
@@ -293,8 +299,8 @@ class SwapOptimizerCallback(BaseCallback):
             # e.g. rl_zoo3 -i, which builds a loaded agent with the optimizer it was saved with
             raise ValueError(
                 f"optimizer={POLICY_OPTIMIZER!r} follows the policy's optimizer, but this {type(self.model).__name__}'s "
-                f"is {getattr(cls, '__name__', cls)}, not a DAmsGrad: name a preset, with only={sorted(optimizers)} "
-                "to swap them all"
+                f"is {getattr(cls, '__name__', cls)}, not a DAmsGrad. {_NO_DAMSGRAD_CAUSES}; or name a preset, "
+                f"with only={sorted(optimizers)} to swap them all"
             )
         own = {key: value for key, value in policy.optimizer_kwargs.items() if key in DAMSGRAD_OWN}
         return cls, {**own, **self.optimizer_kwargs}

@@ -9,9 +9,10 @@ module wraps each sampler so that it also samples ``beta3`` and ``k_dof`` and tr
     rl_zoo3 train --algo sac --env InvertedPendulumBulletEnv-v0 -conf hyperparams/sac.yml \
         -optimize --n-trials 20 --gym-packages sb3_damsgrad.tuning
 
-The search: ``1 - beta3`` log-uniform in [1e-6, 1e-2] (trial parameter ``one_minus_beta3``) and
-``k_dof`` log-uniform in [0.1, 100] (t-Adam's momentum: the t-variants), on top of rl_zoo3's own
-space for the algorithm.
+The search: ``1 - beta3`` log-uniform in [1e-6, 1e-3] (trial parameter ``one_minus_beta3``), from
+``beta3 = beta2`` (SB3's 0.999: t-Adam; any smaller ``beta3`` is that same optimizer, a region the
+sampler would spend trials on) to a memory of 1e6 updates, and ``k_dof`` log-uniform in [0.1, 100]
+(t-Adam's momentum: the t-variants), on top of rl_zoo3's own space for the algorithm.
 
 Re-training a trial (``--storage S --study-name N --trial-id K``; rl_zoo3 2.9 loads from the study
 only with ``--trial-id``, and without it trains the YAML's hyperparameters) goes through rl_zoo3's
@@ -35,6 +36,9 @@ from sb3_damsgrad.zoo import NO_OPTIMIZER_ALGOS, SB3_ADAM_KWARGS
 
 __all__ = ["install", "sample_optimizer_params"]
 
+#: the beta2 of every SB3 Adam (rl_zoo3's samplers leave betas alone): at beta3 <= beta2 DAmsGrad is Adam
+SB3_BETA2 = 0.999
+
 _Sampler = Callable[[optuna.Trial, int, int, dict[str, Any]], dict[str, Any]]
 _Converter = Callable[[dict[str, Any]], dict[str, Any]]
 
@@ -45,7 +49,7 @@ def sample_optimizer_params(trial: optuna.Trial) -> dict[str, float]:
     :param trial: the Optuna trial
     :return: ``{"beta3": ..., "k_dof": ...}``
     """
-    one_minus_beta3 = trial.suggest_float("one_minus_beta3", 1e-6, 1e-2, log=True)
+    one_minus_beta3 = trial.suggest_float("one_minus_beta3", 1e-6, 1.0 - SB3_BETA2, log=True)
     k_dof = trial.suggest_float("k_dof", 0.1, 100.0, log=True)
     return _optimizer_params(one_minus_beta3, k_dof)
 

@@ -22,6 +22,7 @@ __all__ = [
     "Variant",
     "add_variant_options",
     "beta3_argument",
+    "check_beta3",
     "display_name",
     "expand_variants",
     "parse_variant",
@@ -120,7 +121,7 @@ def beta3_argument(text: str) -> float:
     :param text: the value given on the command line
     """
     try:
-        return _check_beta3(float(text))
+        return check_beta3(float(text))
     except ValueError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
 
@@ -160,8 +161,12 @@ def add_variant_options(parser: argparse.ArgumentParser, variants: Sequence[str]
     )
 
 
-def _check_beta3(beta3: float) -> float:
-    # the optimizer refuses it too, but only once its variant trains, after the variants before it
+def check_beta3(beta3: float) -> float:
+    """``beta3``, or a ``ValueError`` naming it unless it lies in [0, 1]. The optimizer refuses it
+    too, but only once its variant trains, after the variants before it.
+
+    :param beta3: a variant's ``beta3``
+    """
     if not 0.0 <= beta3 <= 1.0:
         raise ValueError(f"beta3={beta3!r} must be in [0, 1]")
     return beta3
@@ -169,7 +174,7 @@ def _check_beta3(beta3: float) -> float:
 
 def _with_beta3(key: str, beta3: float) -> Variant:
     # repr is the shortest text that reads back as the same float: :g's 6 digits made 0.9999995 beta3 = 1
-    beta3 = _check_beta3(float(beta3))
+    beta3 = check_beta3(float(beta3))
     return Variant(f"{key}(beta3={beta3!r})", key, beta3)
 
 

@@ -22,7 +22,7 @@ import yaml
 
 from sb3_damsgrad.callbacks import POLICY_OPTIMIZER
 from sb3_damsgrad.presets import PRESETS
-from sb3_damsgrad.variants import TORCH_ADAM
+from sb3_damsgrad.variants import TORCH_ADAM, check_beta3
 
 __all__ = [
     "ALGOS",
@@ -78,9 +78,10 @@ def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
     if source not in table:
         bullet = sorted(env for env in table if "Bullet" in env)
         stand_in = f" (nor for {source}, whose values stand in for it)" if source != env_id else ""
+        listed = f"its PyBullet ones: {', '.join(bullet)}" if bullet else f"it has none for PyBullet; {len(table)} others"
         raise ValueError(
             f"rl_zoo3 has no tuned {algo} hyperparameters for env={env_id!r}{stand_in} (its 'default' entry, tuned "
-            f"for no task, is not used); its PyBullet ones: {', '.join(bullet)}"
+            f"for no task, is not used); {listed}"
         )
     return dict(table[source])
 
@@ -152,6 +153,10 @@ def damsgrad_hyperparams(
     """
     if variant not in VARIANTS:
         raise ValueError(f"Unknown variant={variant!r}; choose one of {list(VARIANTS)}")
+    if beta3 is not None:
+        if variant == TORCH_ADAM:
+            raise ValueError(f"beta3={beta3!r}: {TORCH_ADAM} takes no beta3 (it is SB3's Adam)")
+        check_beta3(beta3)
     if algo in NO_OPTIMIZER_ALGOS and variant != TORCH_ADAM:
         raise ValueError(f"algo={algo!r} trains without a gradient optimizer: it has no {variant} variant")
     params = zoo_hyperparams(algo, env_id)

@@ -175,7 +175,7 @@ def test_swap_callback_takes_a_class_or_follows_the_policy() -> None:
     assert type(model.ent_coef_optimizer) is TdAmsGrad and (group["beta3"], group["k_dof"]) == (0.9995, 1.0)
     assert group["betas"] == (0.9, 0.999) and group["eps"] == 1e-8  # SB3's entropy Adam's, as before the swap
     adam_agent = make_model("sac")  # e.g. one that rl_zoo3 -i loaded with the Adam it was saved with
-    with pytest.raises(ValueError, match=r"follows the policy's optimizer, but this SAC's is Adam"):
+    with pytest.raises(ValueError, match=r"follows the policy's optimizer, but this SAC's is Adam.*-optimize, add --gym-pa"):
         adam_agent.learn(0, callback=SwapOptimizerCallback("policy"))
     assert type(adam_agent.ent_coef_optimizer) is torch.optim.Adam
 
@@ -253,7 +253,8 @@ def test_records_land_every_log_freq_steps_and_tracking_starts_fresh() -> None:
 
 def test_the_rate_callback_warns_when_the_agent_has_no_damsgrad() -> None:
     model = make_model("ppo")  # e.g. an Adam agent that rl_zoo3 -i continued with a td-AmsGrad YAML
-    with pytest.warns(UserWarning, match=r"no DAmsGrad \({'policy.optimizer': 'Adam'}\)"):
+    # or a trial of rl_zoo3 -optimize without the package's samplers: the warning names both causes
+    with pytest.warns(UserWarning, match=r"no DAmsGrad \({'policy.optimizer': 'Adam'}\).*--gym-packages sb3_damsgrad.tuning"):
         model.learn(64, callback=VmaxReplacementCallback(log_freq=32))
 
 

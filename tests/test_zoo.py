@@ -121,6 +121,9 @@ def test_a_trials_params_convert_to_damsgrad(algo: str) -> None:
     sampled = hyperparams_opt.HYPERPARAMS_SAMPLER[algo](trial, 1, 1, {"using_her_replay_buffer": False})
     converted = hyperparams_opt.HYPERPARAMS_CONVERTER[algo](trial.params)
     assert not {"one_minus_beta3", "k_dof"} & set(converted)
+    # beta3 from beta2 = 0.999 up: below it every beta3 is the same optimizer (Adam's second momentum)
+    space = trial.distributions["one_minus_beta3"]
+    assert (space.low, space.high, space.log) == (1e-6, pytest.approx(1e-3, rel=1e-12), True)
     kwargs = converted["policy_kwargs"]
     assert kwargs["optimizer_class"] is DAmsGrad
     eps = {"eps": 1e-5} if algo == "ppo" else {}
@@ -266,3 +269,20 @@ def test_only_an_atari_game_takes_the_atari_entry(monkeypatch: pytest.MonkeyPatc
     spec = gymnasium.envs.registry["CartPole-v1"]
     monkeypatch.setitem(gymnasium.envs.registry, "CartPole-v1", dataclasses.replace(spec, entry_point="ale_py.env:AtariEnv"))
     assert zoo_hyperparams("ppo", "CartPole-v1")["policy"] == "MlpPolicy"
+
+
+def test_a_beta3_the_yaml_could_not_train_with_is_refused_when_asked_for() -> None:
+    """The CLI checks beta3; the Python API wrote it into the YAML (1.5 failed only when rl_zoo3
+    built the model) and dropped it for torch-adam without a word."""
+    env = "InvertedPendulumSwingupBulletEnv-v0"
+    with pytest.raises(ValueError, match=r"beta3=1\.5 must be in"):
+        damsgrad_hyperparams("sac", env, "td-amsgrad", beta3=1.5)
+    with pytest.raises(ValueError, match="torch-adam takes no beta3"):
+        damsgrad_hyperparams("sac", env, TORCH_ADAM, beta3=0.5)
+    assert "beta3=0.999" in damsgrad_hyperparams("sac", env, "td-amsgrad", beta3=0.999)["policy_kwargs"]
+
+
+def test_an_algorithm_without_pybullet_entries_is_told_so() -> None:
+    with pytest.raises(ValueError, match="it has none for PyBullet") as refused:
+        zoo_hyperparams("dqn", "InvertedPendulumBulletEnv-v0")
+    assert not str(refused.value).endswith(": ")
