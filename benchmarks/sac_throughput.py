@@ -749,8 +749,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         table = ["", *format_table(results, models), ""]
         print("\n".join(table), flush=True)
         report += table
-        if TD in results.contenders and TD_CALLBACK in results.contenders:
-            targets = ["### targets", "", *check_targets(results), ""]
+        verdicts = check_targets(results)  # the targets whose two contenders ran
+        if verdicts:
+            targets = ["### targets", "", *verdicts, ""]
             print("\n".join(targets), flush=True)
             report += targets
     if args.profile and TD in configs and TD_CALLBACK in configs:

@@ -436,7 +436,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--output", type=Path, default=None, help="also write the report to this markdown file")
     parser.add_argument("--profile", action="store_true", help="also print torch.profiler tables of the default paths")
     args = parser.parse_args(argv)
-    for option in ("rounds", "steps", "warmup"):
+    for option in ("rounds", "steps", "warmup", "threads"):
         value = getattr(args, option)
         if value is not None and value < (0 if option == "warmup" else 1):
             parser.error(f"--{option} must be positive")

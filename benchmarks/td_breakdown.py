@@ -80,6 +80,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3, help="steps per contender and round")
     parser.add_argument("--compiled", action="store_true", help="also time a one-pass reduction from torch.compile")
     args = parser.parse_args()
+    for option in ("rounds", "steps"):
+        if getattr(args, option) < 1:
+            parser.error(f"--{option} must be positive")
     torch.set_num_threads(1)
     optimizers = {name: build(name) for name in (FUSED_BASELINE, DEFAULT, TD_DEFAULT)}
 

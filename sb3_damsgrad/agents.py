@@ -56,7 +56,8 @@ def resolve_optimizer(optimizer_class: type[DAmsGrad] | str) -> type[DAmsGrad]:
 
     Only DAmsGrad classes: they take the Adam moments a swap carries over and drop Adam's own
     hyperparameters, where another class (SGD, RMSprop, even torch Adam) would take a state it
-    cannot step with, or keep ``beta3`` / ``k_dof`` unused. The preset ``"adam"`` is torch's Adam.
+    cannot step with, or keep ``beta3`` / ``k_dof`` unused. The preset ``"adam"`` (``beta3 = beta2``)
+    steps as torch's Adam does.
 
     :param optimizer_class: a :class:`DAmsGrad` subclass or a preset name
     """

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import math
 import warnings
 from collections.abc import Callable, Iterable
@@ -22,7 +23,7 @@ from sb3_damsgrad.agents import (
 )
 from sb3_damsgrad.optimizer import DAmsGrad, validate_flag, validate_track_every
 
-__all__ = ["POLICY_OPTIMIZER", "SwapOptimizerCallback", "VmaxReplacementCallback"]
+__all__ = ["POLICY_OPTIMIZER", "SwapOptimizerCallback", "VmaxReplacementCallback", "validate_log_freq"]
 
 #: ``SwapOptimizerCallback(optimizer=...)``: the class and d-AmsGrad hyperparameters of the policy's optimizer
 POLICY_OPTIMIZER = "policy"
@@ -34,6 +35,18 @@ _NO_DAMSGRAD_CAUSES = (
 )
 #: the hyperparameters d-AmsGrad adds to Adam's; ``"policy"`` copies these (lr, betas and eps stay SB3's)
 DAMSGRAD_OWN = ("beta3", "k_dof")
+
+
+def validate_log_freq(log_freq: Any) -> int:
+    """``log_freq`` as an int, or a ``ValueError`` naming it unless it is a whole number >= 1 (a YAML's
+    ``1.0e+3`` is one).
+
+    :param log_freq: record every this many environment steps
+    """
+    whole = isinstance(log_freq, (int, np.integer)) or (isinstance(log_freq, float) and log_freq.is_integer())
+    if not whole or isinstance(log_freq, bool) or log_freq < 1:
+        raise ValueError(f"Invalid log_freq={log_freq!r}: it must be a whole number >= 1")
+    return int(log_freq)
 
 
 class _DumpWatcher(KVWriter):
@@ -86,9 +99,7 @@ class VmaxReplacementCallback(BaseCallback):
         self, log_freq: int = 1000, track_every: int = 10, per_layer: bool = False, diagnostics: bool = True, verbose: int = 0
     ) -> None:
         super().__init__(verbose)
-        if not isinstance(log_freq, (int, np.integer)) or isinstance(log_freq, bool) or log_freq < 1:
-            raise ValueError(f"Invalid log_freq={log_freq!r}: it must be an integer >= 1")
-        self.log_freq = int(log_freq)
+        self.log_freq = validate_log_freq(log_freq)
         self.track_every = validate_track_every(track_every)  # as the optimizer will check it
         self.per_layer = validate_flag("per_layer", per_layer)
         self.diagnostics = validate_flag("diagnostics", diagnostics)
@@ -280,15 +291,20 @@ class SwapOptimizerCallback(BaseCallback):
         self.optimizer_class = None if optimizer == POLICY_OPTIMIZER else resolve_optimizer(optimizer)
         if isinstance(only, str):
             only = (only,)
-        if not isinstance(only, (list, tuple)) or not all(isinstance(name, str) for name in only):
+        if not isinstance(only, (list, tuple, set, frozenset)) or not all(isinstance(name, str) for name in only):
             raise ValueError(f"Invalid only={only!r}: it must be an attribute path or a list of them")
-        self.only = tuple(only)
+        self.only = tuple(sorted(only) if isinstance(only, (set, frozenset)) else only)
         if optimizer_kwargs is not None and not isinstance(optimizer_kwargs, dict):
             raise ValueError(f"Invalid optimizer_kwargs={optimizer_kwargs!r}: it must be a dict")
         self.optimizer_kwargs = dict(optimizer_kwargs or {})
         check_swap_kwargs(self.optimizer_kwargs)
-        # bad hyperparameters fail here too, as the optimizer (the policy's is a DAmsGrad) would refuse them
-        (self.optimizer_class or DAmsGrad)([torch.zeros(1)], **self.optimizer_kwargs)
+        # bad hyperparameters fail here too, as the optimizer would refuse them; the policy's class, known
+        # only when training starts, is a DAmsGrad, which may take more keywords than DAmsGrad's own
+        if self.optimizer_class is not None:
+            self.optimizer_class([torch.zeros(1)], **self.optimizer_kwargs)
+        else:
+            own = inspect.signature(DAmsGrad).parameters
+            DAmsGrad([torch.zeros(1)], **{k: v for k, v in self.optimizer_kwargs.items() if k in own})
         self.swapped: list[str] = []
 
     def _policy_optimizer(self, optimizers: dict[str, torch.optim.Optimizer]) -> tuple[type[DAmsGrad], dict[str, Any]]:

@@ -224,7 +224,7 @@ def end_updates(config: Config) -> int:
     """
     tenth = max(config.log_every, config.steps_per_phase // 10)
     # windows end every log_every updates into the phase, and at its end
-    first = (config.steps_per_phase - tenth) // config.log_every * config.log_every
+    first = max(config.steps_per_phase - tenth, 0) // config.log_every * config.log_every
     return config.steps_per_phase - first
 
 

@@ -664,6 +664,7 @@ class DAmsGrad(Optimizer):
         self.track_every = track_every
         self._steps_taken = 0
         self._validated: dict[int, tuple[Any, ...]] = {}
+        self._k_dof_checked: dict[int, tuple[Any, ...]] = {}
         self._cache: dict[int, tuple[tuple[int, ...], list[_Bucket]]] = {}
         self._counters: dict[Tensor, Tensor] = {}
         self._counted: dict[Tensor, int] = {}
@@ -685,12 +686,13 @@ class DAmsGrad(Optimizer):
             )
         # a generator could be read only once: torch's Optimizer takes a list too
         param_group["params"] = params = [params] if isinstance(params, Tensor) else list(params)
+        # (name, tensor) pairs as torch takes them; anything else torch's add_param_group refuses
+        tensors = [p[1] if isinstance(p, tuple) and len(p) == 2 else p for p in params]
+        tensors = [p for p in tensors if isinstance(p, Tensor)]
+        _check_k_dof_fits(merged["k_dof"], tensors)
         if merged["fused"]:
-            for p in params:
-                # (name, tensor) pairs as torch takes them; anything else torch's add_param_group refuses
-                p = p[1] if isinstance(p, tuple) and len(p) == 2 else p
-                if isinstance(p, Tensor):
-                    self._check_fused(p)
+            for p in tensors:
+                self._check_fused(p)
         if "betas" in param_group:
             param_group["betas"] = tuple(param_group["betas"])
         if _is_number(param_group.get("k_dof")):
@@ -737,12 +739,16 @@ class DAmsGrad(Optimizer):
         )
         if self._validated.get(index) == key:
             return
+        # what the k_dof check depends on: not lr, which a schedule may change at every step
+        sizes = (group["k_dof"], *(p.numel() for p in group["params"]))
         try:
             validate_hyperparameters(group)
-            _check_k_dof_fits(group["k_dof"], group["params"])
+            if self._k_dof_checked.get(index) != sizes:
+                _check_k_dof_fits(group["k_dof"], group["params"])
         except ValueError as error:
             raise ValueError(f"param group {index}: {error}") from None
         self._validated[index] = key
+        self._k_dof_checked[index] = sizes
 
     @staticmethod
     def _check_fused(p: Tensor) -> None:
@@ -772,6 +778,7 @@ class DAmsGrad(Optimizer):
                 setattr(self, name, self.__dict__.pop(name))
             self.__dict__.setdefault(f"_{name}", default)
         self.__dict__.setdefault("_validated", {})
+        self.__dict__.setdefault("_k_dof_checked", {})
         self.__dict__.setdefault("_steps_taken", 0)
         self.__dict__.setdefault("_counters", {})
         self.__dict__.setdefault("_counted", {})
@@ -988,7 +995,7 @@ class DAmsGrad(Optimizer):
         for key, param in zip(saved["params"], params):
             state = states.get(key)
             where = f"for parameter {key} of param group {index}"
-            if not state:
+            if state is None or state == {}:
                 continue
             if not isinstance(state, dict):
                 raise RuntimeError(f"state_dict's state {where} is a {type(state).__name__}, not a dict")

@@ -138,7 +138,8 @@ def saved_results(runs: Sequence[Run], config: RunConfig) -> tuple[list[dict[str
     if saved != wanted:
         raise ValueError(f"{out / 'runs.csv'} holds other runs than the {len(runs)} of these options")
     records = table.to_dict("records")
-    infos = [{k: v for k, v in row.items() if not (isinstance(v, float) and math.isnan(v))} for row in records]
+    # an empty cell is what run.json holds as None (torch-adam's beta3): every row keeps every column
+    infos = [{k: None if isinstance(v, float) and math.isnan(v) else v for k, v in row.items()} for row in records]
     for info in infos:
         check_trained_with(info, config, f"a run in {out / 'runs.csv'}")
     # round_trip: pandas' default parser can miss a float's last bit, and the CSVs written again would move
@@ -260,6 +261,8 @@ def execute(run: Run, config: RunConfig, hyperparams_file: Path) -> dict[str, An
         "wall_time_s": round(wall, 1),
         "optimizer_updates": optimizer_updates(_model_zip(folder)),
         "python": platform.python_version(),
+        "versions": _versions(),
+        "machine": _machine(),
     }
     (folder / "run.json").write_text(json.dumps(info, indent=2))
     return info
@@ -341,6 +344,8 @@ def plan(algos: Sequence[str], envs: Sequence[str], variants: Sequence[Variant],
     :param variants: optimizer variants
     :param seeds: seeds
     """
+    # a name given twice is one run: two would train in one folder, and count twice in the report
+    algos, envs = list(dict.fromkeys(algos)), list(dict.fromkeys(envs))
     return [Run(a, e, v, s) for a in algos for e in envs for v in variants for s in seeds]
 
 
@@ -694,6 +699,24 @@ def _versions() -> str:
     return ", ".join(f"{name} {version(name)}" for name in names) + f", Python {platform.python_version()}"
 
 
+def _machine() -> str:
+    return f"{platform.machine()} CPU, {os.cpu_count()} cores"
+
+
+def trained_with(infos: Sequence[dict[str, Any]]) -> str:
+    """The software and machine the runs were trained with, as their ``run.json`` records them; for
+    runs from before it did, this process's (``--report-only`` elsewhere would state its own).
+
+    :param infos: the runs' ``run.json`` contents
+    """
+    stated = []
+    for key, current in (("versions", _versions), ("machine", _machine)):
+        recorded = [info.get(key) for info in infos]
+        known = sorted({str(value) for value in recorded if value is not None})
+        stated.append(" / ".join(known) if recorded and None not in recorded else current())
+    return "; ".join(stated)
+
+
 def _markdown(frame: pd.DataFrame) -> str:
     if frame.empty:
         return "(no rows)\n"
@@ -744,7 +767,7 @@ def report(
     text = (
         "# RL benchmark\n\n"
         f"Command: `{command_line}`\n\n"
-        f"Versions: {_versions()}; {platform.machine()} CPU, {os.cpu_count()} cores.\n\n"
+        f"Versions: {trained_with(infos)}.\n\n"
         f"{len(infos)} runs of {config.steps} environment steps, evaluation every {config.eval_freq} steps "
         f"({config.eval_episodes} episodes); total training wall time {wall / 60:.1f} min.\n"
         f"rl_zoo3 overrides: {' '.join(config.overrides) or 'none'}.\n\n"
@@ -824,6 +847,8 @@ def main(args: argparse.Namespace) -> int:
     variants = expand_variants(args.variants, args.beta3, bases=(PROPOSAL,))
     runs = plan(args.algos, args.envs, variants, list(range(args.seeds)))
     try:  # a misspelt algo or env, or settings that cannot give a report, fail here, before any run starts
+        if args.scheduler is not None and args.backend != "dask":
+            raise ValueError(f"--scheduler {args.scheduler} is a dask scheduler: give --backend dask too")
         if args.eval_freq > args.steps:
             raise ValueError(f"--eval-freq {args.eval_freq} > --steps {args.steps}: the runs would never be evaluated")
         for algo, env, variant in sorted({(run.algo, run.env, run.variant) for run in runs}, key=str):

@@ -20,7 +20,7 @@ from typing import Any
 
 import yaml
 
-from sb3_damsgrad.callbacks import POLICY_OPTIMIZER
+from sb3_damsgrad.callbacks import POLICY_OPTIMIZER, validate_log_freq
 from sb3_damsgrad.presets import PRESETS
 from sb3_damsgrad.variants import TORCH_ADAM, check_beta3
 
@@ -153,6 +153,7 @@ def damsgrad_hyperparams(
     """
     if variant not in VARIANTS:
         raise ValueError(f"Unknown variant={variant!r}; choose one of {list(VARIANTS)}")
+    log_freq = validate_log_freq(log_freq)  # here, not when rl_zoo3 builds the callback from the YAML
     if beta3 is not None:
         if variant == TORCH_ADAM:
             raise ValueError(f"beta3={beta3!r}: {TORCH_ADAM} takes no beta3 (it is SB3's Adam)")

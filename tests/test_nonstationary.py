@@ -289,6 +289,7 @@ def test_the_end_of_a_phase_is_reported_as_the_updates_it_covers() -> None:
     assert nonstationary.end_updates(Config(steps_per_phase=60, log_every=20)) == 20
     # windows of 50, 50, 30: those ending after update 80 (130 - one window of 50) cover 80 updates
     assert nonstationary.end_updates(Config(steps_per_phase=130, log_every=50)) == 80
+    assert nonstationary.end_updates(Config(steps_per_phase=30, log_every=50)) == 30  # one window: the whole phase
     config = Config(steps_per_phase=60, log_every=20, scales=(1.0,))
     curves = pd.DataFrame(
         dict(variant="adam", seed=0, step=[20, 40, 60], updates=20, phase=0, scale=1.0,

@@ -532,6 +532,10 @@ def test_a_refused_param_group_is_not_added() -> None:
         optimizer.add_param_group(dict(params=[torch.zeros(2, requires_grad=True)], foreach=True))
     with pytest.raises(ValueError, match="beta3"):
         optimizer.add_param_group(dict(params=[torch.zeros(2, requires_grad=True)], beta3=2.0))
+    with pytest.raises(ValueError, match="k_dof=3e"):  # k_dof * numel overflows float32: refused when given
+        optimizer.add_param_group(dict(params=[torch.zeros(2, requires_grad=True)], k_dof=3e38))
+    with pytest.raises(ValueError, match="k_dof=3e"):
+        DAmsGrad([torch.zeros(2, requires_grad=True)], k_dof=3e38)
     assert len(optimizer.param_groups) == 1
     optimizer.add_param_group(dict(params=(torch.zeros(2, requires_grad=True) for _ in range(2)), fused=False))
     assert len(optimizer.param_groups[1]["params"]) == 2
@@ -564,6 +568,8 @@ def _trained(optimizer_class: type[torch.optim.Optimizer], **kwargs) -> tuple[to
         (lambda: {**_trained(DAmsGrad)[1].state_dict(), "state": {0: {"step": torch.tensor(2.0)}}}, "lacks"),
         # what a hand-edited or corrupted file may hold, each refused by name before anything is loaded
         (lambda: {**_trained(DAmsGrad)[1].state_dict(), "state": {0: 5}}, "state for parameter 0 .* int, not a dict"),
+        (lambda: {**_trained(DAmsGrad)[1].state_dict(), "state": {0: 0}}, "state for parameter 0 .* int, not a dict"),
+        (lambda: {**_trained(DAmsGrad)[1].state_dict(), "state": {0: []}}, "state for parameter 0 .* list, not a dict"),
         (lambda: _with_state(_trained(DAmsGrad)[1].state_dict(), exp_avg=[0.0] * 3), "exp_avg .* list, not a tensor"),
         (lambda: _with_state(_trained(DAmsGrad)[1].state_dict(), step=torch.tensor(math.nan)), "step .* finite"),
         (lambda: _with_state(_trained(DAmsGrad)[1].state_dict(), step=torch.tensor(-5.0)), "step .* >= 0"),
@@ -589,6 +595,31 @@ def test_a_refused_state_dict_changes_nothing(make, match: str) -> None:
     # an AdamW without weight decay is Adam, and loads
     adam_w = _trained(torch.optim.AdamW, weight_decay=0.0)[1]
     DAmsGrad([torch.zeros(3, requires_grad=True)]).load_state_dict(adam_w.state_dict())
+
+
+def test_a_resumed_run_counts_on_the_steps_taken_not_on_a_parameters_step(path: str) -> None:
+    """A parameter without a gradient is not stepped, but the step is taken: the state dict's
+    steps_taken, not the largest step, is where the resumed run's track_every picks up."""
+    tracked, idle = torch.zeros(4), torch.zeros(3)
+    optimizer = DAmsGrad([tracked, idle], beta3=0.5, **PATHS[path], track_replacements=True, track_every=3)
+    for step in range(5):  # idle has a gradient from step 3 on: its step is 2, the steps taken 5
+        tracked.grad = torch.ones(4)
+        idle.grad = torch.ones(3) if step >= 3 else None
+        optimizer.step()
+    saved = optimizer.state_dict()
+    assert saved["steps_taken"] == 5 and max(s["step"].item() for s in saved["state"].values()) == 5
+    saved["state"][0]["step"] = saved["state"][0]["step"].clone().fill_(3.0)  # the largest step is now 3, not 5
+    resumed = DAmsGrad([tracked.clone(), idle.clone()], **PATHS[path], track_replacements=True, track_every=3)
+    resumed.load_state_dict(saved)
+    assert resumed._steps_taken == 5
+    params = resumed.param_groups[0]["params"]
+    counted = []
+    for _ in range(2):  # steps 5 and 6: only 6 is counted (from the largest step, 3 would be, and 4 not)
+        for p in params:
+            p.grad = torch.ones_like(p)
+        resumed.step()
+        counted.append(sum(c.total for c in resumed.replacement_counts()))
+    assert counted == [0, 4 + 3]
 
 
 def test_counts_survive_loading_and_copies_keep_counting(path: str) -> None:

@@ -173,6 +173,7 @@ def test_bootstrap_cis_are_reproducible_and_leave_numpy_alone() -> None:
         (["--hyperparams", "callback:[]"], "'callback' cannot be overridden"),
         (["--algos", "ars", "--envs", "HalfCheetahBulletEnv-v0"], "algo='ars' trains without a gradient optimizer"),
         (["--algos", "a2c", "--envs", "atari"], "already sets optimizer_class"),
+        (["--scheduler", "tcp://127.0.0.1:8786"], "give --backend dask too"),  # it ran locally without a word
     ],
 )
 def test_misspelt_options_fail_with_a_message_before_any_run(
@@ -378,3 +379,40 @@ def test_the_report_names_a_run_left_out_for_nan_returns(tmp_path: Path, with_na
         assert len(finals) == 5 and not finals["return"].isna().any()
     else:
         assert "Left out" not in text and len(finals) == 6
+
+
+def test_report_only_rebuilds_a_grid_of_torch_adam_first(tmp_path: Path) -> None:
+    """torch-adam's beta3 is an empty cell of runs.csv: --report-only crashed on a grid of torch-adam
+    alone (KeyError 'beta3') and moved the column when its runs came first. The report states the
+    software and machine the runs recorded, not those of whoever writes it again."""
+    import warnings
+
+    from sb3_damsgrad import rl
+
+    config = rl.RunConfig(tmp_path, steps=2000, eval_freq=1000)
+    for names in (["torch-adam"], ["torch-adam", "td-amsgrad"]):
+        variants = [parse_variant(name) for name in names]
+        runs = rl.plan(["sac", "sac"], ["Env-v0"], variants, [0, 1])  # a repeated name is one run
+        assert len(runs) == 2 * len(variants)
+        curves = pd.DataFrame(
+            [("sac", "Env-v0", r.variant.name, r.seed, t, float(r.seed + t / 1000)) for r in runs for t in (1000, 2000)],
+            columns=["algo", "env", "variant", "seed", "timesteps", "return"],
+        )
+        rates = pd.DataFrame(
+            [("sac", "Env-v0", r.variant.name, r.seed, "critic", 1000, 0.5) for r in runs if r.variant.name != "torch-adam"],
+            columns=["algo", "env", "variant", "seed", "optimizer", "timesteps", "rate"],
+        )
+        recorded = dict(wall_time_s=1.0, optimizer_updates=10, versions="torch 0.0", machine="a CPU")
+        infos = [
+            dict(algo="sac", env="Env-v0", seed=r.seed, variant=r.variant.name, beta3=r.variant.hyperparameters()[0],
+                 args=rl.command(r, config, tmp_path / "sac.yml"), **recorded)
+            for r in runs
+        ]  # fmt: skip
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            text = rl.report(runs, config, infos, reps=50, results=(curves, rates))
+            written = {name: (tmp_path / name).read_bytes() for name in ("runs.csv", "scores.csv", "report.md")}
+            saved = rl.saved_results(runs, config)
+            assert rl.report(runs, config, saved[0], reps=50, results=saved[1:]) == text
+        assert {name: (tmp_path / name).read_bytes() for name in written} == written
+        assert "Versions: torch 0.0; a CPU.\n" in text

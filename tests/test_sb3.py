@@ -150,6 +150,27 @@ def test_callback_arguments_are_refused_by_name_when_built(make: Any, match: str
         make()
 
 
+def test_callback_arguments_a_yaml_may_give_are_taken() -> None:
+    assert VmaxReplacementCallback(log_freq=1.0e3).log_freq == 1000  # YAML's 1.0e+3 is a float
+    assert SwapOptimizerCallback(only={ENTROPY}).only == (ENTROPY,)  # as swap_optimizer takes any collection
+
+
+def test_following_the_policy_takes_the_keywords_of_its_class() -> None:
+    """The policy's class is known only when training starts: a DAmsGrad subclass of it may take more."""
+
+    class Labelled(DAmsGrad):
+        def __init__(self, params: Any, label: str = "", **kwargs: Any) -> None:
+            super().__init__(params, **kwargs)
+            self.label = label
+
+    model = make_model("sac", optimizer_class=Labelled)
+    callback = SwapOptimizerCallback("policy", optimizer_kwargs=dict(label="x", beta3=0.9))
+    model.learn(0, callback=callback)
+    assert model.ent_coef_optimizer.label == "x" and model.ent_coef_optimizer.param_groups[0]["beta3"] == 0.9
+    with pytest.raises(ValueError, match=r"beta3=2\.0"):  # DAmsGrad's own keywords are still checked when built
+        SwapOptimizerCallback("policy", optimizer_kwargs=dict(label="x", beta3=2.0))
+
+
 def test_a_swap_to_a_class_that_cannot_take_the_moments_changes_nothing() -> None:
     """SGD would hold Adam's groups and fail at the next update (KeyError 'momentum'); torch Adam would
     keep beta3 and k_dof unused: both are refused before the agent changes."""

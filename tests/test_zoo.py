@@ -280,6 +280,9 @@ def test_a_beta3_the_yaml_could_not_train_with_is_refused_when_asked_for() -> No
     with pytest.raises(ValueError, match="torch-adam takes no beta3"):
         damsgrad_hyperparams("sac", env, TORCH_ADAM, beta3=0.5)
     assert "beta3=0.999" in damsgrad_hyperparams("sac", env, "td-amsgrad", beta3=0.999)["policy_kwargs"]
+    for log_freq in (0, 1.5, "x"):
+        with pytest.raises(ValueError, match="log_freq"):
+            damsgrad_hyperparams("sac", env, "td-amsgrad", log_freq=log_freq)  # type: ignore[arg-type]
 
 
 def test_an_algorithm_without_pybullet_entries_is_told_so() -> None:
