@@ -203,6 +203,7 @@ class _Bucket:
     numel_tensor: Tensor | None = None
     small: list[int] | None = None  # the tensors of the flat reduction, and their lengths on the device
     small_lengths: Tensor | None = None
+    small_index: Tensor | None = None
     chunked: list[int] = field(default_factory=list)  # the others: reduced through the scratch buffers
     # per chunked tensor, the chunks of m and v (None where a chunk would be a copy) and of the scratch
     chunk_views: list[tuple[Sequence[Tensor] | None, Sequence[Tensor] | None, list[Tensor], list[Tensor]]] | None = None
@@ -260,6 +261,11 @@ _KERNEL_BETA1 = 1.0 - 2.0**-24
 #: tensors up to this size are reduced together, concatenated into one flat buffer: there the cost
 #: of an op call outweighs that of copying them
 _BATCHED = 1 << 12
+#: the devices torch.segment_reduce has kernels for
+_SEGMENT_REDUCE_DEVICES = ("cpu", "cuda", "xpu")
+#: the devices whose fused Adam kernel computes its bias corrections in float64, as the fused
+#: t-momentum needs (MPS's takes beta1 as a float32), and the devices the default picks fused on
+_T_FUSED_DEVICES = ("cpu", "cuda")
 
 
 def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dtype: torch.dtype) -> Tensor:
@@ -272,21 +278,26 @@ def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dty
     """
     device = bucket.params[0].device
     if bucket.small is None:
-        bucket.small = [i for i, n in enumerate(bucket.numels) if n <= _BATCHED]
-        bucket.chunked = [i for i, n in enumerate(bucket.numels) if n > _BATCHED]
+        # torch.segment_reduce has no kernel elsewhere (MPS): there every tensor is reduced on its own
+        batched = _BATCHED if device.type in _SEGMENT_REDUCE_DEVICES else -1
+        bucket.small = [i for i, n in enumerate(bucket.numels) if n <= batched]
+        bucket.chunked = [i for i, n in enumerate(bucket.numels) if n > batched]
         lengths = [bucket.numels[i] for i in bucket.small]
         bucket.small_lengths = torch.tensor(lengths, dtype=torch.int64, device=device)
+        # an index on the device: indexing with a list would copy it there, and a GPU would sync for it
+        bucket.small_index = torch.tensor(bucket.small, dtype=torch.int64, device=device)
     small, chunked = bucket.small, bucket.chunked
     if small:
         flat = [torch.cat([tensors[i].reshape(-1) for i in small]).to(acc_dtype) for tensors in (grads, bucket.exp_avgs)]
         scale = torch.cat([bucket.exp_avg_sqs[i].reshape(-1) for i in small]).to(acc_dtype).add_(eps)
         diff = flat[0].sub_(flat[1])
-        segment_sums = torch.segment_reduce(diff.mul_(diff).div_(scale), "sum", lengths=bucket.small_lengths)
+        # unsafe: the lengths are ours and valid, and checking them reads two values back to the host
+        segment_sums = torch.segment_reduce(diff.mul_(diff).div_(scale), "sum", lengths=bucket.small_lengths, unsafe=True)
         if not chunked:
             return segment_sums
     sums = torch.empty(len(grads), dtype=acc_dtype, device=device)
     if small:
-        sums[small] = segment_sums
+        sums.index_copy_(0, cast(Tensor, bucket.small_index), segment_sums)
     # off the CPU a chunk is a whole tensor: there a kernel launch costs more than cache misses
     size = max(bucket.numels[i] for i in chunked)
     size = min(size, _CHUNK) if device.type == "cpu" else size
@@ -623,9 +634,10 @@ class DAmsGrad(Optimizer):
         the usual exponential moving average
     :param foreach: ``True`` forces the multi-tensor path, ``False`` the per-tensor loop (as in
         torch); ``None`` lets the optimizer pick
-    :param fused: ``True`` forces the path on torch's fused Adam kernel, ``False`` rules it out;
-        ``None`` with ``foreach=None`` picks it wherever the kernel takes the parameters (real
-        floating point tensors on CPU, CUDA and the other devices torch's kernel supports), else foreach
+    :param fused: ``True`` forces the path on torch's fused Adam kernel (on devices other than CPU and
+        CUDA with ``k_dof = inf`` only), ``False`` rules it out; ``None`` with ``foreach=None`` picks it
+        wherever the kernel takes the parameters on CPU and CUDA (real floating point tensors without
+        gaps in memory), else foreach
     :param track_replacements: count how often ``v_max`` is replaced by ``v_t``, for
         :meth:`replacement_rate`; also settable later as the attribute of that name (the SB3
         callback :class:`~sb3_damsgrad.VmaxReplacementCallback` turns it on). Off by default because
@@ -692,7 +704,7 @@ class DAmsGrad(Optimizer):
         _check_k_dof_fits(merged["k_dof"], tensors)
         if merged["fused"]:
             for p in tensors:
-                self._check_fused(p)
+                self._check_fused(p, merged["k_dof"])
         if "betas" in param_group:
             param_group["betas"] = tuple(param_group["betas"])
         if _is_number(param_group.get("k_dof")):
@@ -740,22 +752,31 @@ class DAmsGrad(Optimizer):
         if self._validated.get(index) == key:
             return
         # what the k_dof check depends on: not lr, which a schedule may change at every step
-        sizes = (group["k_dof"], *(p.numel() for p in group["params"]))
+        sizes = (group["k_dof"], group["fused"], *(p.numel() for p in group["params"]))
         try:
             validate_hyperparameters(group)
             if self._k_dof_checked.get(index) != sizes:
                 _check_k_dof_fits(group["k_dof"], group["params"])
+                if group["fused"]:
+                    for p in group["params"]:
+                        self._check_fused(p, group["k_dof"])
         except ValueError as error:
             raise ValueError(f"param group {index}: {error}") from None
         self._validated[index] = key
         self._k_dof_checked[index] = sizes
 
     @staticmethod
-    def _check_fused(p: Tensor) -> None:
+    def _check_fused(p: Tensor, k_dof: float) -> None:
         devices = _get_fused_kernels_supported_devices()
         if p.device.type not in devices or not torch.is_floating_point(p) or p.is_complex():
             raise RuntimeError(
                 f"fused=True needs real floating point parameters on one of {devices}; got {p.dtype} on {p.device.type}"
+            )
+        if not math.isinf(k_dof) and p.device.type not in _T_FUSED_DEVICES:
+            raise RuntimeError(
+                f"fused=True with a finite k_dof needs parameters on one of {_T_FUSED_DEVICES}, not {p.device.type}: "
+                "the t-momentum runs torch's kernel with beta1 = 1 - 2^-24, whose bias correction needs the float64 "
+                "arithmetic of those devices' kernels (use foreach=True)"
             )
         if not _is_dense(p):
             raise RuntimeError(
@@ -796,7 +817,8 @@ class DAmsGrad(Optimizer):
         if group["foreach"] is not None:
             return "foreach" if group["foreach"] else "single_tensor"
         fused, foreach = _default_to_fused_or_foreach(params, differentiable=False, use_fused=group["fused"] is None)
-        if fused and all(_is_dense(p) for p in params):
+        # elsewhere (MPS, XPU) torch's kernel is not what this project has tested, nor one torch defaults to
+        if fused and all(_is_dense(p) and p.device.type in _T_FUSED_DEVICES for p in params):
             return "fused"
         native = all(type(p) in (Tensor, torch.nn.Parameter) for p in params)
         return "foreach" if foreach or native else "single_tensor"
@@ -1037,6 +1059,7 @@ class DAmsGrad(Optimizer):
         :param closure: re-evaluates the model and returns the loss
         :return: the loss returned by ``closure``, if given
         """
+        self._refuse_graph_capture()
         loss = None
         if closure is not None:
             with torch.enable_grad():
@@ -1053,11 +1076,13 @@ class DAmsGrad(Optimizer):
                     raise RuntimeError("DAmsGrad does not support sparse gradients")
                 if p.is_complex():
                     raise RuntimeError("DAmsGrad does not support complex parameters")
+                if g.dtype != p.dtype:  # (torch lets a parameter's grad_dtype differ)
+                    raise RuntimeError(f"DAmsGrad needs each gradient in its parameter's dtype: got {g.dtype} for {p.dtype}")
             self._check_group(index, group)
             buckets = self._cached_buckets(index, group, params)
             if buckets is None and self._path(group, params) == "fused":
                 for p in params:
-                    self._check_fused(p)
+                    self._check_fused(p, group["k_dof"])
             stepped.append((index, group, params, grads, buckets))
 
         track = self.track_replacements and self._steps_taken % self.track_every == 0
@@ -1083,6 +1108,20 @@ class DAmsGrad(Optimizer):
                 bucket_grads = grads if len(buckets) == 1 else [grads[i] for i in bucket.indices]
                 IMPLEMENTATIONS[bucket.path](bucket, bucket_grads, **hyperparameters)
         return loss
+
+    def _refuse_graph_capture(self) -> None:
+        """Raise while a CUDA / XPU graph is being captured, as torch's optimizers do without
+        ``capturable``: the loop and foreach paths keep step counts on the host, so a replayed graph
+        would repeat the captured step's bias corrections."""
+        if torch.compiler.is_compiling():  # inductor decides on graphs itself, as for torch's optimizers
+            return
+        accelerator = torch.accelerator.current_accelerator(check_available=True)
+        if accelerator is not None and accelerator.type in ("cuda", "xpu"):
+            if torch.accelerator.current_stream().is_capturing():
+                raise RuntimeError(
+                    f"Attempting {accelerator.type.upper()} graph capture of step() for an instance of "
+                    f"{type(self).__name__}, which cannot be captured (it has no capturable mode)"
+                )
 
     # ------------------------------------------------------------------ replacement diagnostics
     def _flush_counted(self, buckets: list[_Bucket]) -> None:

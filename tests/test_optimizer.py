@@ -1015,3 +1015,94 @@ def test_a_tensor_lr_edited_in_place_is_checked_again(path: str) -> None:
 def test_tensor_betas_are_refused_as_tensors() -> None:
     with pytest.raises(ValueError, match="Tensor"):
         DAmsGrad([torch.zeros(2, requires_grad=True)], betas=(torch.tensor(0.9), torch.tensor(0.999)))
+
+
+def test_the_t_momentum_reads_nothing_back_to_the_host() -> None:
+    """On a GPU a value read back waits for every queued kernel: the t-momentum's segmented sum
+    checked its lengths that way, and putting its sums in place indexed with a host list."""
+    from torch.profiler import profile
+
+    params = [torch.randn(s) for s in [(64, 8), (64,), (256, 64)]]  # flat-reduced, and one reduced in chunks
+    for kwargs in (dict(foreach=True), dict(fused=True)):
+        optimizer = DAmsGrad(params, k_dof=1.0, **kwargs)
+        for _ in range(2):
+            for p in params:
+                p.grad = torch.randn_like(p)
+            optimizer.step()
+        with profile() as prof:
+            optimizer.step()
+        readers = set()
+        for event in prof.events():
+            if event.name == "aten::_local_scalar_dense":
+                while event.cpu_parent is not None and event.name in ("aten::_local_scalar_dense", "aten::item"):
+                    event = event.cpu_parent
+                readers.add(event.name)
+        # (what is left reads CPU tensors: the loop's step counts, on the host on every device)
+        assert not readers & {"aten::segment_reduce", "aten::index_put_", "aten::index", "aten::_to_copy"}, readers
+
+
+def test_where_segment_reduce_has_no_kernel_each_tensor_is_reduced_on_its_own(monkeypatch: pytest.MonkeyPatch) -> None:
+    """MPS has no torch.segment_reduce: there the small tensors go the large ones' way, to the same weights."""
+    from sb3_damsgrad import optimizer as module
+
+    shapes, stream = [(5, 3), (7,), (300,)], gradient_stream([(5, 3), (7,), (300,)], 6, seed=5)
+    results = []
+    for devices in (module._SEGMENT_REDUCE_DEVICES, ()):
+        monkeypatch.setattr(module, "_SEGMENT_REDUCE_DEVICES", devices)
+        params = [torch.ones(s, dtype=torch.float64) for s in shapes]
+        optimizer = DAmsGrad(params, lr=0.1, beta3=0.99, k_dof=1.0, foreach=True)
+        train(optimizer, params, stream)
+        results.append([optimizer.state[p]["t_weight"].clone() for p in params] + params)
+    torch.testing.assert_close(results[1], results[0], rtol=1e-12, atol=0)
+
+
+def test_the_fused_t_momentum_is_refused_where_the_kernel_rounds_its_bias_correction(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """MPS's fused kernel takes beta1 as a float32: the t-momentum's 1 - 2^-24 would lose its bias
+    correction. Such devices (here the meta device, posing as one) default to foreach, and fused=True
+    with a finite k_dof is refused; with k_dof = inf the kernel is torch's AMSGrad, and serves."""
+    from sb3_damsgrad import optimizer as module
+
+    monkeypatch.setattr(module, "_get_fused_kernels_supported_devices", lambda: ["cpu", "cuda", "meta"])
+    meta = torch.zeros(4, device="meta")
+    with pytest.raises(RuntimeError, match="fused=True with a finite k_dof needs parameters on one of"):
+        DAmsGrad([meta], k_dof=1.0, fused=True)
+    DAmsGrad([meta], fused=True)
+    optimizer = DAmsGrad([meta], k_dof=1.0)
+    assert optimizer.implementation() == "foreach"
+    optimizer = DAmsGrad([meta], fused=True)
+    optimizer.param_groups[0]["k_dof"] = 1.0  # edited later: refused at the next step
+    meta.grad = torch.zeros(4, device="meta")
+    with pytest.raises(RuntimeError, match="finite k_dof"):
+        optimizer.step()
+
+
+def test_a_graph_capture_is_refused_before_anything_changes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """As torch's Adam without capturable: a replayed graph would repeat the captured bias corrections."""
+
+    class Capturing:
+        def is_capturing(self) -> bool:
+            return True
+
+    p = torch.zeros(3, requires_grad=True)
+    optimizer = DAmsGrad([p], lr=0.1)
+    p.grad = torch.ones(3)
+    monkeypatch.setattr(torch.accelerator, "current_accelerator", lambda check_available=False: torch.device("cuda"))
+    monkeypatch.setattr(torch.accelerator, "current_stream", lambda device=None: Capturing())
+    with pytest.raises(RuntimeError, match="CUDA graph capture of step"):
+        optimizer.step()
+    assert torch.equal(p, torch.zeros(3)) and not optimizer.state
+
+
+def test_a_gradient_of_another_dtype_is_refused_before_anything_changes(path: str) -> None:
+    """torch lets a parameter's grad_dtype differ (float32 gradients of bfloat16 weights); the kernels
+    do not take them, and failed after part of the state had moved."""
+    first, second = torch.zeros(3, dtype=torch.bfloat16), torch.zeros(2, dtype=torch.bfloat16, requires_grad=True)
+    optimizer = DAmsGrad([first, second], lr=0.1, **PATHS[path])
+    first.grad = torch.ones(3, dtype=torch.bfloat16)
+    second.grad_dtype = None
+    second.grad = torch.ones(2)
+    with pytest.raises(RuntimeError, match=r"gradient in its parameter's dtype: got torch\.float32 for torch\.bfloat16"):
+        optimizer.step()
+    assert torch.equal(first, torch.zeros(3, dtype=torch.bfloat16)) and not optimizer.state
