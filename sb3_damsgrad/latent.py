@@ -650,8 +650,9 @@ def plot(runs: pd.DataFrame, curves: pd.DataFrame, summary: pd.DataFrame, varian
             spread = jitter.uniform(-0.15, 0.15, len(values))
             ax.scatter(position + spread, values, s=12, color=colors[variant.name], alpha=0.6)
             row = summary[(summary["variant"] == variant.name) & (summary["metric"] == metric)].iloc[0]
-            ax.errorbar(position, row["mean"], yerr=[[row["mean"] - row["ci_low"]], [row["ci_high"] - row["mean"]]],
-                        fmt="_", markersize=22, capsize=6, color="black")  # fmt: skip
+            with np.errstate(invalid="ignore"):  # runs that all diverged: inf - inf, a bar not drawn
+                below, above = row["mean"] - row["ci_low"], row["ci_high"] - row["mean"]
+            ax.errorbar(position, row["mean"], yerr=[[below], [above]], fmt="_", markersize=22, capsize=6, color="black")
         labels = [display_name(v.name).replace("(beta3=", "\nbeta3=").rstrip(")") for v in variants]
         ax.set_xticks(range(len(variants)), labels, fontsize=7, rotation=30, ha="right", rotation_mode="anchor")
         _log_scale_if_positive(ax, runs[metric].to_numpy(), "log")
@@ -802,7 +803,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-every", type=int, default=defaults.log_every, help="updates per logged window")
     parser.add_argument("--horizon", type=int, default=defaults.horizon, help="T of the T-step prediction errors")
     parser.add_argument("--lr", type=float, default=defaults.lr, help="learning rate")
-    parser.add_argument("--betas", nargs=2, type=float, default=list(defaults.betas), metavar=("BETA1", "BETA2"))
+    parser.add_argument(
+        "--betas", nargs=2, type=float, default=list(defaults.betas), metavar=("BETA1", "BETA2"),
+        help="decay rates of the first and second momentum",
+    )  # fmt: skip
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size, help="transitions per update")
     parser.add_argument("--latent-dim", type=int, default=defaults.latent_dim, help="dimension of the latent")
     parser.add_argument("--hidden", type=int, default=defaults.hidden, help="units per hidden layer")

@@ -503,7 +503,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=defaults.steps_per_phase, help="optimizer updates per phase")
     parser.add_argument("--scales", nargs="+", type=float, default=list(defaults.scales), help="target scale of each phase")
     parser.add_argument("--lr", type=float, default=defaults.lr, help="learning rate")
-    parser.add_argument("--betas", nargs=2, type=float, default=list(defaults.betas), metavar=("BETA1", "BETA2"))
+    parser.add_argument(
+        "--betas", nargs=2, type=float, default=list(defaults.betas), metavar=("BETA1", "BETA2"),
+        help="decay rates of the first and second momentum",
+    )  # fmt: skip
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size, help="fresh samples per update")
     parser.add_argument("--hidden", type=int, default=defaults.hidden, help="units per hidden layer")
     parser.add_argument("--layers", type=int, default=defaults.layers, help="hidden layers")

@@ -403,8 +403,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trials", type=positive_int, default=60, help="Optuna trials per variant")
     parser.add_argument("--steps", type=positive_int, default=3000, help="optimizer steps per trial")
     parser.add_argument("--seed", type=non_negative_int, default=0, help="seed of the TPE sampler")
-    parser.add_argument("--lr-range", type=float, nargs=2, default=LR_RANGE, metavar=("LOW", "HIGH"))
-    parser.add_argument("--k-dof-range", type=float, nargs=2, default=K_DOF_RANGE, metavar=("LOW", "HIGH"))
+    parser.add_argument(
+        "--lr-range", type=float, nargs=2, default=LR_RANGE, metavar=("LOW", "HIGH"), help="the tuned lr's range (log)"
+    )
+    parser.add_argument(
+        "--k-dof-range", type=float, nargs=2, default=K_DOF_RANGE, metavar=("LOW", "HIGH"),
+        help="the tuned k_dof's range (log; the t-variants)",
+    )  # fmt: skip
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 

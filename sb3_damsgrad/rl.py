@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import importlib.util
 import json
 import math
 import os
@@ -807,7 +808,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-freq", type=positive_int, default=1000, help="steps between replacement-rate records")
     parser.add_argument("--jobs", type=positive_int, default=1, help="runs in parallel")
     parser.add_argument("--backend", choices=["local", "dask"], default="local", help="where runs execute")
-    parser.add_argument("--scheduler", default=None, help="dask scheduler address (default: a local cluster)")
+    parser.add_argument("--scheduler", default=None, help="dask scheduler address (none: a local cluster)")
     parser.add_argument("--bootstrap-reps", type=positive_int, default=2000, help="bootstrap replications of the CIs")
     parser.add_argument("--output-dir", type=Path, default=Path("docs/results/rl"), help="output folder")
     parser.add_argument(
@@ -849,6 +850,8 @@ def main(args: argparse.Namespace) -> int:
     try:  # a misspelt algo or env, or settings that cannot give a report, fail here, before any run starts
         if args.scheduler is not None and args.backend != "dask":
             raise ValueError(f"--scheduler {args.scheduler} is a dask scheduler: give --backend dask too")
+        if args.backend == "dask" and importlib.util.find_spec("dask") is None:
+            raise ValueError('--backend dask needs dask: pip install "sb3-damsgrad[distributed]"')
         if args.eval_freq > args.steps:
             raise ValueError(f"--eval-freq {args.eval_freq} > --steps {args.steps}: the runs would never be evaluated")
         for algo, env, variant in sorted({(run.algo, run.env, run.variant) for run in runs}, key=str):

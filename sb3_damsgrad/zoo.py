@@ -224,8 +224,12 @@ def main(argv: list[str] | None = None) -> int:
 
     :param argv: command-line arguments (default ``sys.argv[1:]``)
     """
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("root", nargs="?", default="hyperparams", help="the hyperparams folder")
+    parser = argparse.ArgumentParser(
+        prog="python -m sb3_damsgrad.zoo",
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("root", nargs="?", default="hyperparams", help="the hyperparams folder to write")
     args = parser.parse_args(argv)
     for path, text in expected_files(args.root).items():
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -416,3 +416,15 @@ def test_report_only_rebuilds_a_grid_of_torch_adam_first(tmp_path: Path) -> None
             assert rl.report(runs, config, saved[0], reps=50, results=saved[1:]) == text
         assert {name: (tmp_path / name).read_bytes() for name in written} == written
         assert "Versions: torch 0.0; a CPU.\n" in text
+
+
+def test_the_dask_backend_without_dask_is_refused_before_any_file(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import importlib.util
+
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "dask" else find_spec(name, *a))
+    assert main(["rl", *TINY, "--variants", "td-amsgrad", "--backend", "dask", "--output-dir", str(tmp_path / "rl")]) == 2
+    assert 'pip install "sb3-damsgrad[distributed]"' in capsys.readouterr().err
+    assert not (tmp_path / "rl").exists()
