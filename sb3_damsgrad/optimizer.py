@@ -1017,7 +1017,7 @@ class DAmsGrad(Optimizer):
         for key, param in zip(saved["params"], params):
             state = states.get(key)
             where = f"for parameter {key} of param group {index}"
-            if state is None or state == {}:
+            if state is None or (isinstance(state, dict) and not state):
                 continue
             if not isinstance(state, dict):
                 raise RuntimeError(f"state_dict's state {where} is a {type(state).__name__}, not a dict")
