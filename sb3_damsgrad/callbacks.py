@@ -162,6 +162,8 @@ class VmaxReplacementCallback(BaseCallback):
         if self._watcher in self.logger.output_formats:
             self.logger.output_formats.remove(self._watcher)
         if any(key.startswith("damsgrad/") for key in self.logger.name_to_value):
+            # the step in the row too, as SB3's dumps have it: CSV keeps no step of its own
+            self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
             self.logger.dump(self.num_timesteps)
 
     def _on_dump(self, keys: Iterable[str], step: int) -> None:

@@ -11,6 +11,9 @@ Per parameter tensor ``theta`` with gradient ``g`` at step ``t``::
 
 ``beta3 <= beta2`` is Adam, ``beta3 = 1`` is AMSGrad.
 
+t-Adam's momentum is that of its journal version and its authors' code: ``w`` from the squared
+distance of ``g`` to ``m`` in units of ``v + eps``, ``beta_w = W / (W + w)``, ``W <- beta1 * (W + w)``.
+
 The arithmetic lives in one function per implementation path (per-tensor loop, multi-tensor
 ``torch._foreach_*``, and torch's fused Adam kernel); :class:`DAmsGrad` validates, owns the state
 and picks the path.
@@ -1006,6 +1009,12 @@ class DAmsGrad(Optimizer):
         missing = [key for key in _GROUP_KEYS if key not in saved and key not in kept]
         if missing:
             raise ValueError(f"state_dict param group {index} lacks {missing}: it is not from DAmsGrad or torch.optim.Adam")
+        # NAdam's and RAdam's groups have Adam's hyperparameters, but neither beta3 (DAmsGrad) nor amsgrad (Adam, AdamW)
+        if "beta3" not in saved and "amsgrad" not in saved:
+            raise ValueError(
+                f"state_dict param group {index} has neither beta3 nor amsgrad: it is not from DAmsGrad or "
+                "torch.optim.Adam (NAdam's or RAdam's moments do not step as Adam's)"
+            )
         if saved.get("maximize"):
             raise ValueError(f"state_dict param group {index} has maximize=True: DAmsGrad only minimizes")
         if saved.get("decoupled_weight_decay") and saved["weight_decay"] != 0:

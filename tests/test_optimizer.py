@@ -564,6 +564,8 @@ def _trained(optimizer_class: type[torch.optim.Optimizer], **kwargs) -> tuple[to
         (lambda: _trained(torch.optim.SGD, momentum=0.9)[1].state_dict(), "lacks"),
         (lambda: _trained(torch.optim.Adam, maximize=True)[1].state_dict(), "maximize"),
         (lambda: _trained(torch.optim.AdamW, weight_decay=0.5)[1].state_dict(), "decoupled"),
+        (lambda: _trained(torch.optim.NAdam)[1].state_dict(), "neither beta3 nor amsgrad"),  # it loaded silently
+        (lambda: _trained(torch.optim.RAdam)[1].state_dict(), "neither beta3 nor amsgrad"),
         (lambda: _with(_trained(DAmsGrad)[1].state_dict(), beta3=2.0), "beta3"),
         (lambda: {**_trained(DAmsGrad)[1].state_dict(), "state": {0: {"step": torch.tensor(2.0)}}}, "lacks"),
         # what a hand-edited or corrupted file may hold, each refused by name before anything is loaded

@@ -381,6 +381,8 @@ def test_the_update_after_the_last_step_is_logged(tmp_path: Path, monkeypatch: p
         [r1 / t1, r2 / t2, (r2 + r3) / (t2 + t3)], rel=1e-12
     )
     assert table["time/total_timesteps"].iloc[1] == 192
+    # the callback's own dump at training end names its step too: a CSV keeps no other
+    assert table["time/total_timesteps"].to_list() == [128, 192, 192]
     assert callback._watcher not in model.logger.output_formats  # gone with the training
 
 
