@@ -157,6 +157,17 @@ def test_paired_differences_see_what_the_independent_bootstrap_cannot() -> None:
     assert row["lower_on_seeds"] == "8/8" and row["ci_low"] < 0.5 < row["ci_high"]
 
 
+def test_the_probability_of_improvement_is_that_of_the_lower_error() -> None:
+    """Errors: lower is better. td-AmsGrad's errors 1..5 against t-Adam's 2..6: of the 25 pairs
+    td-AmsGrad's is lower in 15 and ties in 4 (each counts half), so P = 17/25, not 8/25."""
+    rows = [{"variant": variant, "seed": seed, **{column: float(seed + 1 + shift) for column, _ in METRICS}}
+            for variant, shift in (("td-amsgrad", 0), ("t-adam", 1)) for seed in range(5)]  # fmt: skip
+    row = improvement_table(pd.DataFrame(rows), reps=300).iloc[0]
+    assert row["probability"] == pytest.approx(17 / 25)
+    assert row["ci_low"] <= row["probability"] <= row["ci_high"]
+    assert row["error_difference"] == pytest.approx(-1.0) and row["lower_on_seeds"] == "5/5"
+
+
 def test_cpg_legs_settle_into_the_gait() -> None:
     config = replace(TINY_DATA, length=200, phase_noise=0.0, observation_noise=0.0, frequency_jitter=0.0)
     states, gaits = cpg_trajectories(12, config, np.random.default_rng(0))

@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 import shlex
 import shutil
+import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -220,12 +222,19 @@ def test_a_failed_run_stops_the_grid_before_the_queued_runs_train(monkeypatch: p
     from sb3_damsgrad import rl
 
     started = []
+    beside = threading.Event()  # set when run 1 has started: with two workers, run 0 fails only then
 
     def execute(run: rl.Run, config: rl.RunConfig, path: Path) -> dict[str, object]:
         started.append(run.seed)
-        time.sleep(0.1 if run.seed == 0 else 0.5)  # a run fails once the grid waits on it
+        if run.seed == 1:
+            beside.set()
         if run.seed == 0:
+            if jobs == 2:
+                beside.wait(timeout=10)
+            else:
+                time.sleep(0.1)  # a run fails once the grid waits on it
             raise RuntimeError(f"run {run.seed} failed")
+        time.sleep(0.5)
         return dict(seed=run.seed)
 
     monkeypatch.setattr(rl, "execute", execute)
@@ -233,6 +242,7 @@ def test_a_failed_run_stops_the_grid_before_the_queued_runs_train(monkeypatch: p
     config = rl.RunConfig(tmp_path, steps=200, eval_freq=100)
     for jobs, expected in ((1, [0]), (2, [0, 1])):  # with two workers, run 1 began beside run 0
         started.clear()
+        beside.clear()
         with pytest.raises(RuntimeError, match="run 0 failed"):
             list(rl._local_backend([(run, tmp_path / "td3.yml") for run in runs], config, jobs=jobs))
         assert sorted(started) == expected
@@ -259,11 +269,24 @@ def test_report_statistics_on_hand_made_scores() -> None:
     assert scores.loc["td-amsgrad", "iqm"] == pytest.approx((90 + 100 + 250) / 3)  # the middle three of five
     assert scores.loc["t-adam", "iqm"] == pytest.approx((60 + 80 + 100) / 3)
     assert scores.loc["t-adam", "1/(1-beta3)"] == pytest.approx(1000)
+    # each CI is its own aggregate's stratified bootstrap, as rliable gives it for these scores
+    from rliable import metrics
+
+    from sb3_damsgrad.rl import interval_estimates
+
+    by_variant = {v: g["return"].to_numpy()[:, None] for v, g in finals.groupby("variant")}
+    for name, aggregate in (("mean", metrics.aggregate_mean), ("iqm", metrics.aggregate_iqm)):
+        _, intervals = interval_estimates(by_variant, lambda x, f=aggregate: np.array([f(x)]), 200, 0)
+        for variant, interval in intervals.items():
+            row = scores.loc[variant]
+            assert (row[f"{name}_ci_low"], row[f"{name}_ci_high"]) == pytest.approx(tuple(interval[:, 0]))
+            assert row[f"{name}_ci_low"] <= row[name] <= row[f"{name}_ci_high"]
 
     table = improvement_table(finals, reps=200)
     row = table.iloc[0]
     # of the 25 (td, t-adam) pairs td is higher in 17 and ties in 1 (100 = 100), which counts half
     assert row["comparison"] == "td-amsgrad > t-adam" and row["probability"] == pytest.approx(17.5 / 25)
+    assert row["ci_low"] <= row["probability"] <= row["ci_high"] and row["ci_low"] < row["ci_high"]
     # seeds both have: 0, 2, 3, 4, with differences 0, -20, 10, 100; higher (strictly) on 3 and 4
     assert row["paired_difference"] == pytest.approx(22.5) and row["higher_on_seeds"] == "2/4"
     assert row["difference_ci_low"] < 22.5 < row["difference_ci_high"]
