@@ -212,6 +212,27 @@ def test_evaluate_windows_and_one_step_horizon() -> None:
         windows(trajectories, 16)
 
 
+def test_the_four_errors_against_a_model_worked_out_by_hand() -> None:
+    """A model whose latent is the first two state dimensions, whose dynamics stand still and whose
+    decoder says 0: each error follows from the states alone (squared errors, not absolute ones)."""
+    from types import SimpleNamespace
+
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(3, 7, 4))  # 3 trajectories of 7 states
+    model = SimpleNamespace(
+        encode=lambda x: (x[..., :2], None), predict=lambda z: z, decoder=lambda z: torch.zeros(*z.shape[:-1], 4)
+    )
+    errors = evaluate(model, torch.from_numpy(states), horizon=3)  # type: ignore[arg-type]
+    z = states[..., :2]
+    variance = z.reshape(-1, 2).var(axis=0, ddof=1).sum()
+    cut = np.concatenate([states[:, 0:4], states[:, 3:7]])  # windows of 4 states start at 0 and 3
+    assert errors["state_1step"] == pytest.approx(np.mean(states[:, 1:] ** 2))
+    assert errors["state_Tstep"] == pytest.approx(np.mean(cut[:, 1:] ** 2))
+    assert errors["latent_1step"] == pytest.approx(np.mean(((z[:, :-1] - z[:, 1:]) ** 2).sum(-1)) / variance)
+    held = cut[:, :1, :2]  # the rollout stays at each window's first latent
+    assert errors["latent_Tstep"] == pytest.approx(np.mean(((held - cut[:, 1:, :2]) ** 2).sum(-1)) / variance)
+
+
 def test_loss_trains_the_encoder_through_the_bootstrapped_target(monkeypatch: pytest.MonkeyPatch) -> None:
     torch.manual_seed(0)
     model = LatentDynamics(18, 3, hidden=8, layers=1)
