@@ -755,14 +755,11 @@ class DAmsGrad(Optimizer):
         if self._validated.get(index) == key:
             return
         # what the k_dof check depends on: not lr, which a schedule may change at every step
-        sizes = (group["k_dof"], group["fused"], *(p.numel() for p in group["params"]))
+        sizes = (group["k_dof"], *(p.numel() for p in group["params"]))
         try:
             validate_hyperparameters(group)
             if self._k_dof_checked.get(index) != sizes:
                 _check_k_dof_fits(group["k_dof"], group["params"])
-                if group["fused"]:
-                    for p in group["params"]:
-                        self._check_fused(p, group["k_dof"])
         except ValueError as error:
             raise ValueError(f"param group {index}: {error}") from None
         self._validated[index] = key
@@ -837,7 +834,8 @@ class DAmsGrad(Optimizer):
     # ------------------------------------------------------------------ state
     @staticmethod
     def _cache_key(group: dict[str, Any], params: list[Tensor]) -> tuple[Any, ...]:
-        return (group["foreach"], group["fused"], *(id(p) for p in params))
+        # k_dof's finiteness too: the buckets are built (and the fused path checked) for one or the other
+        return (group["foreach"], group["fused"], math.isinf(group["k_dof"]), *(id(p) for p in params))
 
     def _cached_buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[_Bucket] | None:
         """The group's buckets of the previous step, if they still serve these parameters and state."""

@@ -1078,6 +1078,18 @@ def test_the_fused_t_momentum_is_refused_where_the_kernel_rounds_its_bias_correc
     meta.grad = torch.zeros(4, device="meta")
     with pytest.raises(RuntimeError, match="finite k_dof"):
         optimizer.step()
+    # edited after steps (the CPU posing as such a device, since the meta device cannot step):
+    # the buckets of k_dof = inf do not serve a finite one, and their rebuild checks the path again
+    p = torch.zeros(4, requires_grad=True)
+    optimizer = DAmsGrad([p], fused=True)
+    p.grad = torch.ones(4)
+    optimizer.step()
+    monkeypatch.setattr(module, "_T_FUSED_DEVICES", ("cuda",))
+    optimizer.param_groups[0]["k_dof"] = 1.0
+    before = p.clone()
+    with pytest.raises(RuntimeError, match="finite k_dof"):
+        optimizer.step()
+    assert torch.equal(p, before)
 
 
 def test_a_graph_capture_is_refused_before_anything_changes(monkeypatch: pytest.MonkeyPatch) -> None:
