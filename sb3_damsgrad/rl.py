@@ -43,7 +43,7 @@ import yaml
 
 from sb3_damsgrad.arguments import positive_int, zoo_hyperparameter
 from sb3_damsgrad.variants import TORCH_ADAM, Variant, beta3_argument, expand_variants, variant_argument
-from sb3_damsgrad.zoo import ENVS, damsgrad_hyperparams
+from sb3_damsgrad.zoo import ENVS, check_override_names, damsgrad_hyperparams
 
 __all__ = ["Run", "RunConfig", "add_arguments", "check_resumable", "main", "plan", "report", "run_all", "saved_results"]
 
@@ -856,6 +856,11 @@ def main(args: argparse.Namespace) -> int:
             raise ValueError(f"--eval-freq {args.eval_freq} > --steps {args.steps}: the runs would never be evaluated")
         for algo, env, variant in sorted({(run.algo, run.env, run.variant) for run in runs}, key=str):
             damsgrad_hyperparams(algo, env, variant.preset, config.log_freq, beta3=variant.beta3)
+        for algo in sorted({run.algo for run in runs}):  # every override goes to every algo
+            try:
+                check_override_names(algo, [override.partition(":")[0] for override in config.overrides])
+            except ValueError as error:
+                raise ValueError(f"--hyperparams: {error}") from None
         check_resumable(runs, config)
         saved = saved_results(runs, config) if args.report_only else None
     except (ValueError, FileNotFoundError) as error:

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import argparse
 import ast
+import difflib
+import inspect
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -29,6 +31,7 @@ __all__ = [
     "ENVS",
     "TORCH_ADAM",
     "VARIANTS",
+    "check_override_names",
     "damsgrad_hyperparams",
     "policy_kwargs_string",
     "write_hyperparams",
@@ -84,6 +87,47 @@ def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
             f"for no task, is not used); {listed}"
         )
     return dict(table[source])
+
+
+#: the hyperparameters rl_zoo3's ExperimentManager takes for itself; it passes every other one to the algorithm
+ZOO_KEYS = (
+    "n_envs",
+    "n_timesteps",
+    "normalize",
+    "monitor_kwargs",
+    "env_kwargs",
+    "frame_stack",
+    "env_wrapper",
+    "vec_env_wrapper",
+    "callback",
+    "noise_type",
+    "noise_std",
+)
+#: the algorithm arguments the ExperimentManager sets itself (a hyperparameter of the same name is passed twice)
+ZOO_SET_ARGUMENTS = ("env", "tensorboard_log", "seed", "verbose", "device")
+
+
+def check_override_names(algo: str, names: list[str] | tuple[str, ...]) -> None:
+    """Refuse hyperparameter names that neither rl_zoo3 nor ``algo``'s constructor takes, which rl_zoo3 would
+    refuse with a ``TypeError`` only once the first run has built its environments.
+
+    :param algo: rl_zoo3 algorithm name, e.g. ``"sac"``
+    :param names: the hyperparameter names, e.g. ``["learning_starts"]``
+    :raises ValueError: naming the first such name, with the closest accepted ones
+    """
+    from rl_zoo3.utils import ALGOS as ZOO_ALGOS
+
+    parameters = inspect.signature(ZOO_ALGOS[algo].__init__).parameters
+    if any(parameter.kind is inspect.Parameter.VAR_KEYWORD for parameter in parameters.values()):
+        return
+    accepted = {*ZOO_KEYS, *(name for name in parameters if name not in ("self", *ZOO_SET_ARGUMENTS))}
+    for name in names:
+        if name in ZOO_SET_ARGUMENTS:
+            raise ValueError(f"hyperparameter {name!r}: rl_zoo3 sets it itself, from its own options")
+        if name not in accepted:
+            close = difflib.get_close_matches(name, sorted(accepted), n=3)
+            hint = f"; did you mean {', '.join(close)}?" if close else ""
+            raise ValueError(f"hyperparameter {name!r}: neither rl_zoo3 nor {ZOO_ALGOS[algo].__name__} takes it{hint}")
 
 
 def _is_atari(env_id: str) -> bool:

@@ -176,6 +176,13 @@ def test_bootstrap_cis_are_reproducible_and_leave_numpy_alone() -> None:
         (["--algos", "ars", "--envs", "HalfCheetahBulletEnv-v0"], "algo='ars' trains without a gradient optimizer"),
         (["--algos", "a2c", "--envs", "atari"], "already sets optimizer_class"),
         (["--scheduler", "tcp://127.0.0.1:8786"], "give --backend dask too"),  # it ran locally without a word
+        # rl_zoo3 raised a TypeError only once the first run had built its environments
+        (
+            ["--hyperparams", "learnin_starts:10"],
+            "'learnin_starts': neither rl_zoo3 nor TD3 takes it; did you mean learning_starts",
+        ),
+        (["--hyperparams", "seed:3"], "'seed': rl_zoo3 sets it itself"),
+        (["--algos", "sac", "ppo", "--hyperparams", "n_epochs:3"], "'n_epochs': neither rl_zoo3 nor SAC takes it"),
     ],
 )
 def test_misspelt_options_fail_with_a_message_before_any_run(

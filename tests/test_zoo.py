@@ -14,7 +14,16 @@ import yaml
 from rl_zoo3 import hyperparams_opt
 
 from sb3_damsgrad import PRESETS, TdAmsGrad
-from sb3_damsgrad.zoo import ALGOS, ENVS, TORCH_ADAM, VARIANTS, damsgrad_hyperparams, expected_files, zoo_hyperparams
+from sb3_damsgrad.zoo import (
+    ALGOS,
+    ENVS,
+    TORCH_ADAM,
+    VARIANTS,
+    check_override_names,
+    damsgrad_hyperparams,
+    expected_files,
+    zoo_hyperparams,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 #: overrides that make a run last a few seconds; everything else comes from the YAML
@@ -289,3 +298,24 @@ def test_an_algorithm_without_pybullet_entries_is_told_so() -> None:
     with pytest.raises(ValueError, match="it has none for PyBullet") as refused:
         zoo_hyperparams("dqn", "InvertedPendulumBulletEnv-v0")
     assert not str(refused.value).endswith(": ")
+
+
+def test_every_name_in_rl_zoo3s_own_yamls_passes_the_override_check() -> None:
+    from importlib import resources
+
+    from rl_zoo3.utils import ALGOS as ZOO_ALGOS
+
+    folder = resources.files("rl_zoo3").joinpath("hyperparams")
+    checked = 0
+    for algo in ZOO_ALGOS:
+        if not folder.joinpath(f"{algo}.yml").is_file():
+            continue
+        table = yaml.load(folder.joinpath(f"{algo}.yml").read_text(), Loader=yaml.UnsafeLoader)
+        for entry in table.values():
+            check_override_names(algo, list(entry))  # the names rl_zoo3 itself trains with are not refused
+            checked += 1
+    assert checked > 100
+    with pytest.raises(ValueError, match="'n_epochs': neither rl_zoo3 nor SAC takes it"):
+        check_override_names("sac", ["n_envs", "normalize", "n_epochs"])
+    with pytest.raises(ValueError, match="'device': rl_zoo3 sets it itself"):
+        check_override_names("ppo", ["device"])
