@@ -427,21 +427,27 @@ def _score_matrix(curves: pd.DataFrame) -> tuple[np.ndarray, dict[str, np.ndarra
     return frames, {variant: table.loc[variant].to_numpy() for variant in table.index.get_level_values(0).unique()}
 
 
-def _without_nan_runs(curves: pd.DataFrame) -> tuple[pd.DataFrame, str]:
-    """The curves without the runs that have a NaN evaluation return, and those runs named (or "").
+def _without_nan_runs(curves: pd.DataFrame, rates: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame, str]:
+    """The curves and replacement rates without the runs that have a NaN evaluation return, and
+    those runs named (or "").
 
     A NaN would blank every statistic of its variant, or drop its evaluation from every curve.
 
     :param curves: from :func:`load_curves`
+    :param rates: from :func:`load_replacement_rates`
     """
     keys = ["algo", "env", "variant", "seed"]
     bad = curves.loc[curves["return"].isna(), keys].drop_duplicates()
     if bad.empty:
-        return curves, ""
+        return curves, rates, ""
     names = ", ".join(f"{algo} {env} {variant} seed {seed}" for algo, env, variant, seed in bad.itertuples(index=False))
     warnings.warn(f"NaN evaluation returns in {names}: these runs are left out of the scores and curves", stacklevel=2)
-    kept = curves.merge(bad, on=keys, how="left", indicator=True)
-    return kept[kept["_merge"] == "left_only"].drop(columns="_merge").reset_index(drop=True), names
+
+    def kept(frame: pd.DataFrame) -> pd.DataFrame:
+        merged = frame.merge(bad, on=keys, how="left", indicator=True)
+        return merged[merged["_merge"] == "left_only"].drop(columns="_merge").reset_index(drop=True)
+
+    return kept(curves), kept(rates) if len(rates) else rates, names
 
 
 def final_scores(curves: pd.DataFrame, last: int = 1) -> pd.DataFrame:
@@ -642,6 +648,23 @@ def mean_over_seeds(rates: pd.DataFrame) -> pd.Series:
     return pd.Series(mean, index=pd.Index(steps, name="timesteps"), name="rate")
 
 
+def curve_iqms(curves: pd.DataFrame, reps: int = 2000, seed: int = 0) -> tuple[np.ndarray, dict[str, Any], dict[str, Any]]:
+    """The learning curves of one task: at each evaluation all its runs share, each variant's IQM of
+    the returns across seeds, with its 95% stratified-bootstrap CI.
+
+    :param curves: from :func:`load_curves`, of one algo and env
+    :param reps: bootstrap replications
+    :param seed: seed of the bootstrap
+    :return: the evaluation timesteps, and per variant the IQMs and their ``(2, evaluations)`` CIs
+    """
+    from rliable import metrics
+
+    frames, scores = _score_matrix(curves)
+    iqm = lambda x: np.array([metrics.aggregate_iqm(x[:, i]) for i in range(x.shape[1])])  # noqa: E731
+    points, intervals = interval_estimates(scores, iqm, reps, seed)
+    return frames, points, intervals
+
+
 def plot(curves: pd.DataFrame, rates: pd.DataFrame, path: Path, reps: int = 2000, seed: int = 0) -> None:
     """Learning curves (IQM across seeds, 95% CIs) above the replacement rates, one column per task.
 
@@ -655,16 +678,13 @@ def plot(curves: pd.DataFrame, rates: pd.DataFrame, path: Path, reps: int = 2000
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from rliable import metrics
 
     tasks = sorted(curves.groupby(["algo", "env"]).groups)
     fig, axes = plt.subplots(2, len(tasks), figsize=(6 * len(tasks), 8), squeeze=False)
     variants = sorted(curves["variant"].unique())
     colors = {variant: plt.get_cmap("tab10")(i % 10) for i, variant in enumerate(variants)}
     for column, (algo, env) in enumerate(tasks):
-        frames, scores = _score_matrix(curves[(curves["algo"] == algo) & (curves["env"] == env)])
-        iqm = lambda x: np.array([metrics.aggregate_iqm(x[:, i]) for i in range(x.shape[1])])  # noqa: E731
-        points, intervals = interval_estimates(scores, iqm, reps, seed)
+        frames, points, intervals = curve_iqms(curves[(curves["algo"] == algo) & (curves["env"] == env)], reps, seed)
         ax = axes[0, column]
         for variant in variants:
             if variant in points:
@@ -755,7 +775,7 @@ def report(
     curves.to_csv(out / "curves.csv", index=False)
     rates.to_csv(out / "replacement_rates.csv", index=False)
     pd.DataFrame(infos).drop(columns=["skipped"], errors="ignore").to_csv(out / "runs.csv", index=False)
-    curves, left_out = _without_nan_runs(curves)
+    curves, rates, left_out = _without_nan_runs(curves, rates)
     finals = final_scores(curves)
     finals.to_csv(out / "final_scores.csv", index=False)
     scores = score_table(finals, infos, reps=reps)

@@ -88,7 +88,12 @@ def test_rl_runs_reports_and_resumes(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(
-    ("option", "value", "message"), [("--steps", "300", "steps=200, not 300"), ("--log-freq", "25", "log_freq=50, not 25")]
+    ("option", "value", "message"),
+    [
+        ("--steps", "300", "steps=200, not 300"),
+        ("--log-freq", "25", "log_freq=50, not 25"),
+        ("--hyperparams", "learning_starts:50", "overrides=('learning_starts:100',), not ('learning_starts:50',)"),
+    ],
 )
 def test_rl_refuses_to_resume_with_other_settings(
     option: str, value: str, message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
@@ -340,12 +345,19 @@ def test_a_run_with_a_nan_return_is_left_out_by_name() -> None:
     curves.loc[(curves["variant"] == "td-amsgrad") & (curves["seed"] == 2) & (curves["timesteps"] == 2000), "return"] = float(
         "nan"
     )
+    rates = pd.DataFrame(
+        [("sac", "Env-v0", v, s, "critic", 1000, 0.5) for v in ("td-amsgrad", "t-adam") for s in range(3)],
+        columns=["algo", "env", "variant", "seed", "optimizer", "timesteps", "rate"],
+    )
     with pytest.warns(UserWarning, match="sac Env-v0 td-amsgrad seed 2"):
-        kept, names = rl._without_nan_runs(curves)
+        kept, kept_rates, names = rl._without_nan_runs(curves, rates)
     assert names == "sac Env-v0 td-amsgrad seed 2" and len(kept) == len(curves) - 2
+    # the replacement-rate panel leaves the run out too, as the report says
+    assert len(kept_rates) == len(rates) - 1 and list(kept_rates.columns) == list(rates.columns)
+    assert not ((kept_rates["variant"] == "td-amsgrad") & (kept_rates["seed"] == 2)).any()
     frames, matrices = rl._score_matrix(kept)
     assert list(frames) == [1000, 2000] and matrices["td-amsgrad"].shape == (2, 2) and matrices["t-adam"].shape == (3, 2)
-    assert rl._without_nan_runs(kept)[1] == ""
+    assert rl._without_nan_runs(kept, kept_rates)[2] == ""
 
 
 def test_runs_skipped_after_a_failure_are_not_handed_on(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
@@ -404,11 +416,14 @@ def test_the_report_names_a_run_left_out_for_nan_returns(tmp_path: Path, with_na
         warnings.simplefilter("ignore")
         text = rl.report(runs, rl.RunConfig(tmp_path, steps=2000, eval_freq=1000), infos, reps=50, results=(curves, rates))
     finals = pd.read_csv(tmp_path / "final_scores.csv")
+    runs_counted = pd.read_csv(tmp_path / "scores.csv").set_index("variant")["runs"].to_dict()
+    assert "total training wall time 0.1 min" in text  # six runs of 1 s
     if with_nan:
         assert "Left out of the scores and curves, for NaN evaluation returns: sac Env-v0 td-amsgrad seed 2.\n" in text
         assert len(finals) == 5 and not finals["return"].isna().any()
+        assert runs_counted == {"t-adam": 3, "td-amsgrad": 2}
     else:
-        assert "Left out" not in text and len(finals) == 6
+        assert "Left out" not in text and len(finals) == 6 and runs_counted == {"t-adam": 3, "td-amsgrad": 3}
 
 
 def test_report_only_rebuilds_a_grid_of_torch_adam_first(tmp_path: Path) -> None:
@@ -428,6 +443,7 @@ def test_report_only_rebuilds_a_grid_of_torch_adam_first(tmp_path: Path) -> None
             [("sac", "Env-v0", r.variant.name, r.seed, t, float(r.seed + t / 1000)) for r in runs for t in (1000, 2000)],
             columns=["algo", "env", "variant", "seed", "timesteps", "return"],
         )
+        curves.loc[0, "return"] = 105.24500585765199  # pandas' default parser reads back 105.245005857652
         rates = pd.DataFrame(
             [("sac", "Env-v0", r.variant.name, r.seed, "critic", 1000, 0.5) for r in runs if r.variant.name != "torch-adam"],
             columns=["algo", "env", "variant", "seed", "optimizer", "timesteps", "rate"],
@@ -443,6 +459,7 @@ def test_report_only_rebuilds_a_grid_of_torch_adam_first(tmp_path: Path) -> None
             text = rl.report(runs, config, infos, reps=50, results=(curves, rates))
             written = {name: (tmp_path / name).read_bytes() for name in ("runs.csv", "scores.csv", "report.md")}
             saved = rl.saved_results(runs, config)
+            pd.testing.assert_frame_equal(saved[1], curves, check_exact=True)
             assert rl.report(runs, config, saved[0], reps=50, results=saved[1:]) == text
         assert {name: (tmp_path / name).read_bytes() for name in written} == written
         assert "Versions: torch 0.0; a CPU.\n" in text
@@ -458,3 +475,39 @@ def test_the_dask_backend_without_dask_is_refused_before_any_file(
     assert main(["rl", *TINY, "--variants", "td-amsgrad", "--backend", "dask", "--output-dir", str(tmp_path / "rl")]) == 2
     assert 'pip install "sb3-damsgrad[distributed]"' in capsys.readouterr().err
     assert not (tmp_path / "rl").exists()
+
+
+def test_returns_are_the_mean_over_evaluation_episodes(tmp_path: Path) -> None:
+    from sb3_damsgrad import rl
+
+    config = rl.RunConfig(tmp_path, steps=2000, eval_freq=1000)
+    run = rl.plan(["sac"], ["Env-v0"], [parse_variant("td-amsgrad")], [0])[0]
+    logs = run.folder(config) / "logs" / "sac" / "Env-v0_1"
+    logs.mkdir(parents=True)
+    (run.folder(config) / "run.json").write_text("{}")
+    np.savez(logs / "evaluations.npz", timesteps=np.array([1000, 2000]), results=np.array([[0.0, 0.0, 10.0], [1.0, 2.0, 6.0]]))
+    curves = rl.load_curves(config, [run])
+    assert curves["timesteps"].tolist() == [1000, 2000]
+    assert curves["return"].tolist() == pytest.approx([10 / 3, 3.0])  # not the median, 0 and 2
+
+
+def test_the_figures_curves_are_iqms_across_seeds() -> None:
+    from sb3_damsgrad import rl
+
+    returns = {"td-amsgrad": [0.0, 0.0, 0.0, 100.0], "t-adam": [1.0, 2.0, 3.0, 4.0]}
+    curves = pd.DataFrame(
+        [
+            ("sac", "Env-v0", v, s, t, r + t / 1000)
+            for v, rs in returns.items()
+            for s, r in enumerate(rs)
+            for t in (1000, 2000)
+        ],
+        columns=["algo", "env", "variant", "seed", "timesteps", "return"],
+    )
+    frames, points, intervals = rl.curve_iqms(curves, reps=200)
+    assert list(frames) == [1000, 2000]
+    # the IQM of four runs is the mean of the middle two (the mean of the td-amsgrad runs is 26 and 27)
+    np.testing.assert_allclose(points["td-amsgrad"], [1.0, 2.0])
+    np.testing.assert_allclose(points["t-adam"], [3.5, 4.5])
+    assert intervals["t-adam"].shape == (2, 2) and (intervals["t-adam"][0] <= points["t-adam"]).all()
+    assert (points["t-adam"] <= intervals["t-adam"][1]).all()
