@@ -679,7 +679,6 @@ class DAmsGrad(Optimizer):
         self.track_every = track_every
         self._steps_taken = 0
         self._validated: dict[int, tuple[Any, ...]] = {}
-        self._k_dof_checked: dict[int, tuple[Any, ...]] = {}
         self._cache: dict[int, tuple[tuple[int, ...], list[_Bucket]]] = {}
         self._counters: dict[Tensor, Tensor] = {}
         self._counted: dict[Tensor, int] = {}
@@ -748,22 +747,31 @@ class DAmsGrad(Optimizer):
             group["k_dof"],
             group["foreach"],
             group["fused"],
-            # a key added (one of Adam's own), a parameter appended
-            len(group),
-            len(group["params"]),
+            len(group),  # a key added: one of Adam's own
         )
         if self._validated.get(index) == key:
             return
-        # what the k_dof check depends on: not lr, which a schedule may change at every step
-        sizes = (group["k_dof"], *(p.numel() for p in group["params"]))
         try:
             validate_hyperparameters(group)
-            if self._k_dof_checked.get(index) != sizes:
-                _check_k_dof_fits(group["k_dof"], group["params"])
         except ValueError as error:
             raise ValueError(f"param group {index}: {error}") from None
         self._validated[index] = key
-        self._k_dof_checked[index] = sizes
+
+    def _check_new_buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> None:
+        """What the group's buckets are built for: checked when they are built anew, for new parameters
+        (appended, swapped in, given a gradient) or a new ``k_dof``.
+
+        :param index: the group's index
+        :param group: the param group
+        :param params: its parameters with a gradient
+        """
+        try:
+            _check_k_dof_fits(group["k_dof"], params)
+        except ValueError as error:
+            raise ValueError(f"param group {index}: {error}") from None
+        if self._path(group, params) == "fused":
+            for p in params:
+                self._check_fused(p, group["k_dof"])
 
     @staticmethod
     def _check_fused(p: Tensor, k_dof: float) -> None:
@@ -799,7 +807,6 @@ class DAmsGrad(Optimizer):
                 setattr(self, name, self.__dict__.pop(name))
             self.__dict__.setdefault(f"_{name}", default)
         self.__dict__.setdefault("_validated", {})
-        self.__dict__.setdefault("_k_dof_checked", {})
         self.__dict__.setdefault("_steps_taken", 0)
         self.__dict__.setdefault("_counters", {})
         self.__dict__.setdefault("_counted", {})
@@ -834,8 +841,9 @@ class DAmsGrad(Optimizer):
     # ------------------------------------------------------------------ state
     @staticmethod
     def _cache_key(group: dict[str, Any], params: list[Tensor]) -> tuple[Any, ...]:
-        # k_dof's finiteness too: the buckets are built (and the fused path checked) for one or the other
-        return (group["foreach"], group["fused"], math.isinf(group["k_dof"]), *(id(p) for p in params))
+        # k_dof too: the buckets are built (and the fused path checked) for a finite or an infinite one,
+        # and whether k_dof * numel fits the dtype is checked where they are built
+        return (group["foreach"], group["fused"], group["k_dof"], *(id(p) for p in params))
 
     def _cached_buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[_Bucket] | None:
         """The group's buckets of the previous step, if they still serve these parameters and state."""
@@ -1087,9 +1095,8 @@ class DAmsGrad(Optimizer):
                     raise RuntimeError(f"DAmsGrad needs each gradient in its parameter's dtype: got {g.dtype} for {p.dtype}")
             self._check_group(index, group)
             buckets = self._cached_buckets(index, group, params)
-            if buckets is None and self._path(group, params) == "fused":
-                for p in params:
-                    self._check_fused(p, group["k_dof"])
+            if buckets is None:
+                self._check_new_buckets(index, group, params)
             stepped.append((index, group, params, grads, buckets))
 
         track = self.track_replacements and self._steps_taken % self.track_every == 0

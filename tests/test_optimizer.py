@@ -1120,3 +1120,127 @@ def test_a_gradient_of_another_dtype_is_refused_before_anything_changes(path: st
     with pytest.raises(RuntimeError, match=r"gradient in its parameter's dtype: got torch\.float32 for torch\.bfloat16"):
         optimizer.step()
     assert torch.equal(first, torch.zeros(3, dtype=torch.bfloat16)) and not optimizer.state
+
+
+def test_k_dof_is_checked_for_parameters_appended_or_swapped_in(path: str) -> None:
+    """k_dof * numel must fit the dtype for every parameter that steps: one appended to a group, or
+    put in place of another, was stepped unchecked (NaN weights)."""
+    for edit in ("append", "swap"):
+        p = torch.zeros(1)
+        optimizer = DAmsGrad([p], k_dof=1e38, **PATHS[path])
+        p.grad = torch.ones(1)
+        optimizer.step()
+        big = torch.zeros(10)
+        big.grad = torch.ones(10)
+        if edit == "append":
+            optimizer.param_groups[0]["params"].append(big)
+        else:
+            optimizer.param_groups[0]["params"][0] = big
+        with pytest.raises(ValueError, match=r"param group 0: Invalid k_dof=1e\+38.* 10 elements"):
+            optimizer.step()
+        assert torch.equal(big, torch.zeros(10)) and big not in optimizer.state, edit
+
+
+def test_a_param_group_with_any_tensor_too_large_for_its_k_dof_is_not_added() -> None:
+    optimizer = DAmsGrad([torch.zeros(1)])
+    with pytest.raises(ValueError, match="10 elements"):
+        optimizer.add_param_group(dict(params=[torch.zeros(1), torch.zeros(10)], k_dof=1e38))
+    assert len(optimizer.param_groups) == 1
+
+
+@pytest.mark.parametrize("k_dof", [math.inf, 1.0])
+def test_a_transposed_gradient_steps_the_fused_path_as_the_others(k_dof: float) -> None:
+    """torch's fused kernel pairs elements in memory order: a gradient laid out otherwise than its
+    parameter must be copied first."""
+    results = []
+    for options in (PATHS["foreach"], PATHS["fused"]):
+        p = torch.ones(3, 4)
+        optimizer = DAmsGrad([p], lr=0.1, k_dof=k_dof, **options)
+        for t in range(3):
+            p.grad = torch.arange(12.0).reshape(4, 3).t() * (t + 1)  # (3, 4) with strides (1, 3)
+            optimizer.step()
+        results.append(p)
+    torch.testing.assert_close(results[1], results[0], rtol=1e-6, atol=1e-7)
+
+
+def test_an_infinite_distance_leaves_m_to_every_path_alike(chunking: str) -> None:
+    """A gradient so large that (g - m)^2 / (v + eps) overflows gives w = 0 (beta_w = 1): m stays, and
+    the fused path's per-tensor kernel call (for large CPU tensors) must not divide 0 by 0 in its
+    lr correction."""
+    results = []
+    for options in (PATHS["single_tensor"], PATHS["fused"]):
+        p = torch.ones(8)
+        optimizer = DAmsGrad([p], lr=0.1, k_dof=1.0, **options)
+        p.grad = torch.full((8,), 1e19)  # 1e38 / 1e-8 is inf in float32
+        optimizer.step()
+        results.append((p, optimizer.state[p]["exp_avg"]))
+    assert torch.isfinite(results[1][0]).all()
+    assert torch.equal(results[1][1], torch.zeros(8))  # beta_w = 1: m did not move
+    torch.testing.assert_close(results[1][0], results[0][0])
+
+
+def test_steps_taken_from_an_adam_state_dict_is_its_largest_step() -> None:
+    a, b = torch.zeros(2, requires_grad=True), torch.zeros(3, requires_grad=True)
+    adam = torch.optim.Adam([a, b])
+    for t in range(5):
+        a.grad = torch.ones(2)
+        b.grad = torch.ones(3) if t < 2 else None  # b stepped twice, a five times
+        adam.step()
+    optimizer = DAmsGrad([a, b])
+    optimizer.load_state_dict(adam.state_dict())
+    assert optimizer.state_dict()["steps_taken"] == 5
+
+
+def test_a_state_with_beta1_zero_saves_and_loads(path: str) -> None:
+    """With beta1 = 0 every t_weight is 0, a valid count to load."""
+    p = torch.ones(3)
+    optimizer = DAmsGrad([p], betas=(0.0, 0.99), k_dof=1.0, **PATHS[path])
+    p.grad = torch.ones(3)
+    optimizer.step()
+    assert optimizer.state[p]["t_weight"].item() == 0.0
+    again = DAmsGrad([p], betas=(0.0, 0.99), k_dof=1.0, **PATHS[path])
+    again.load_state_dict(optimizer.state_dict())
+    assert again.state[p]["t_weight"].item() == 0.0
+
+
+def test_loading_another_paths_state_keeps_this_optimizers_path() -> None:
+    p = torch.ones(3)
+    foreach = DAmsGrad([p], **PATHS["foreach"])
+    p.grad = torch.ones(3)
+    foreach.step()
+    fused = DAmsGrad([p], **PATHS["fused"])
+    fused.load_state_dict(foreach.state_dict())
+    assert fused.param_groups[0]["fused"] is True and fused.param_groups[0]["foreach"] is False
+    fused.step()
+    assert fused.implementation() == "fused"
+
+
+def test_the_t_weight_of_a_loaded_adam_state_starts_from_its_beta1() -> None:
+    p = torch.ones(3, requires_grad=True)
+    adam = torch.optim.Adam([p], betas=(0.8, 0.999))
+    p.grad = torch.ones(3)
+    adam.step()
+    optimizer = TAdam([p])
+    optimizer.load_state_dict(adam.state_dict())
+    assert optimizer.state[p]["t_weight"].item() == pytest.approx(0.8 / 0.2)  # W_0 = beta1 / (1 - beta1)
+
+
+def test_counts_gathered_before_tracking_is_switched_off_can_still_be_read() -> None:
+    p = torch.ones(3)
+    optimizer = DAmsGrad([p], track_replacements=True)
+    p.grad = torch.ones(3)
+    optimizer.step()  # the first step replaces every v_max
+    optimizer.track_replacements = False
+    assert optimizer.replacement_rate() == 1.0
+
+
+def test_group_rates_leave_out_the_counts_of_a_removed_group() -> None:
+    """A removed group's counts went to the last group's rate."""
+    p, q = torch.zeros(3), torch.zeros(3)
+    optimizer = DAmsGrad([dict(params=[p], beta3=0.5), dict(params=[q], beta3=1.0)], track_replacements=True)
+    for scale in (10.0, 0.01, 0.01):
+        p.grad, q.grad = torch.full((3,), scale), torch.full((3,), scale)
+        optimizer.step()
+    # p's v_max (beta3 = 0.5) was replaced at each step, q's (beta3 = 1, AMSGrad) only at the first
+    del optimizer.param_groups[1]
+    assert optimizer.group_replacement_rates() == [1.0]
