@@ -31,7 +31,7 @@ from sb3_damsgrad.latent import (
     windows,
 )
 from sb3_damsgrad.nonstationary import stream_seeds
-from sb3_damsgrad.variants import parse_variant
+from sb3_damsgrad.variants import display_name, parse_variant
 
 UPDATES = 120
 TINY = [
@@ -365,3 +365,77 @@ def test_the_figure_is_drawn_when_every_run_diverged(tmp_path: Path, value: floa
     )
     plot(runs, curves, summary, variants, tmp_path / "latent.png")
     assert (tmp_path / "latent.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_summary_is_the_mean_over_seeds() -> None:
+    """Errors 1, 2, 9 over three seeds: the mean is 4 (the median, 2, would hide the bad seed)."""
+    errors = (1.0, 2.0, 9.0)
+    runs = pd.DataFrame([{"variant": "t-adam", "seed": s, **{c: e for c, _ in METRICS}} for s, e in enumerate(errors)])
+    summary = summary_table(runs, [parse_variant("t-adam")], reps=200)
+    assert summary["mean"].tolist() == pytest.approx([4.0] * len(METRICS))
+    assert (summary["ci_low"] <= 4.0).all() and (summary["ci_high"] >= 4.0).all()
+    assert (summary["ci_low"] < summary["ci_high"]).all()
+
+
+def test_the_paired_difference_ci_encloses_the_difference() -> None:
+    """Per-seed differences that vary (-3..+2): the CI of the errors' difference, negated back from the
+    negated scores, must have its ends swapped, or its low end lies above the difference."""
+    differences = [-3.0, -1.0, 0.5, 2.0, -2.0, -1.5]
+    rows = []
+    for seed, difference in enumerate(differences):
+        rows.append({"variant": "t-adam", "seed": seed, **{c: 10.0 + seed for c, _ in METRICS}})
+        rows.append({"variant": "td-amsgrad", "seed": seed, **{c: 10.0 + seed + difference for c, _ in METRICS}})
+    table = improvement_table(pd.DataFrame(rows), reps=500)
+    assert table["error_difference"].tolist() == pytest.approx([np.mean(differences)] * len(METRICS))
+    assert (table["difference_ci_low"] < table["error_difference"]).all()
+    assert (table["error_difference"] < table["difference_ci_high"]).all()
+    assert (table["lower_on_seeds"] == "4/6").all()
+
+
+def _markdown_rows(text: str, header_start: str) -> list[dict[str, str]]:
+    """The rows of the markdown table in ``text`` whose header line starts with ``header_start``, by column."""
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(header_start))
+    header = [cell.strip() for cell in lines[start].strip("|").split("|")]
+    rows = []
+    for line in lines[start + 2 :]:
+        if not line.startswith("|"):
+            break
+        rows.append(dict(zip(header, (cell.strip() for cell in line.strip("|").split("|")))))
+    return rows
+
+
+def test_the_reported_errors_are_the_summarys_under_their_titles(tiny_run: Path) -> None:
+    """Each cell of latent.md's error table is summary.csv's mean [low, high] of that variant and error,
+    under that error's title (spelt out here: a swap of METRICS' titles must not pass unseen)."""
+    titles = {
+        "state_1step": "state, 1-step",
+        "state_Tstep": "state, T-step",
+        "latent_1step": "latent, 1-step",
+        "latent_Tstep": "latent, T-step",
+    }
+    summary = pd.read_csv(tiny_run / "summary.csv", float_precision="round_trip")
+    rows = {row["variant"]: row for row in _markdown_rows((tiny_run / "latent.md").read_text(), "| variant | state, ")}
+    assert len(rows) == len(VARIANTS)
+    for row in summary.itertuples(index=False):
+        cell = rows[display_name(str(row.variant))][titles[str(row.metric)]]
+        assert cell == f"{row.mean:.4g} [{row.ci_low:.4g}, {row.ci_high:.4g}]"
+    # the 1-step and T-step errors differ, so a cell under the wrong title would not match
+    state = summary[summary["metric"].isin(["state_1step", "state_Tstep"])].pivot(index="variant", columns="metric")
+    assert (state["mean"]["state_1step"] != state["mean"]["state_Tstep"]).all()
+
+
+def test_the_last_short_window_is_the_mean_over_its_own_updates(monkeypatch: pytest.MonkeyPatch) -> None:
+    """25 updates logged every 10: the last window has 5 updates, and its loss is their mean."""
+    losses: list[float] = []
+    loss = LatentDynamics.loss
+
+    def recording_loss(self: LatentDynamics, *args: Any) -> torch.Tensor:
+        value = loss(self, *args)
+        losses.append(value.item())
+        return value
+
+    monkeypatch.setattr(LatentDynamics, "loss", recording_loss)
+    _, curves = train(parse_variant("t-adam"), 0, replace(TINY_CONFIG, updates=25, log_every=10, eval_every=10))
+    assert curves["step"].tolist() == [10, 20, 25] and len(losses) == 25
+    assert curves["loss"].tolist() == pytest.approx([np.mean(losses[:10]), np.mean(losses[10:20]), np.mean(losses[20:])])
