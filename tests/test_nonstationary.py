@@ -6,6 +6,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import pytest
 import torch
@@ -298,3 +299,53 @@ def test_the_end_of_a_phase_is_reported_as_the_updates_it_covers() -> None:
     summary = nonstationary.summarize(curves, config)
     assert summary["normalized_loss_end_mean"].tolist() == [1.0]
     assert "whole phase / its last 20 updates" in nonstationary.report([parse_variant("adam")], [0], config, summary)
+
+
+def _windows(**columns: Any) -> pd.DataFrame:
+    """Hand-made curves: one row per logged window, ``normalized_loss`` equal to ``loss`` (scale 1 unless given)."""
+    frame = pd.DataFrame(dict(variant="adam", seed=0, phase=0, scale=1.0, replacement_rate=0.5) | columns)
+    if "normalized_loss" not in frame:
+        frame["normalized_loss"] = frame["loss"] / frame["scale"] ** 2
+    return frame
+
+
+def test_a_phases_mean_weights_each_window_by_its_updates() -> None:
+    """Windows of 50, 50 and 30 updates with losses 1, 1, 4: the phase's mean loss is 220 / 130 = 1.69,
+    not the windows' plain mean, 2."""
+    config = Config(steps_per_phase=130, log_every=50, scales=(1.0,))
+    curves = _windows(step=[50, 100, 130], updates=[50, 50, 30], loss=[1.0, 1.0, 4.0])
+    summary = nonstationary.summarize(curves, config)
+    assert summary["normalized_loss_mean"].tolist() == pytest.approx([220 / 130])
+    # the end: the windows ending after update 50 (130 - 80), 50 and 30 updates
+    assert summary["normalized_loss_end_mean"].tolist() == pytest.approx([(50 + 120) / 80])
+
+
+def test_the_spread_over_seeds_is_the_sample_standard_deviation() -> None:
+    """Two seeds with phase losses 1 and 4: the _std columns hold their standard deviation (ddof=1, as
+    pandas' std), 2.12, not their variance, 4.5."""
+    config = Config(steps_per_phase=50, log_every=50, scales=(1.0,))
+    curves = _windows(seed=[0, 1], step=50, updates=50, loss=[1.0, 4.0], replacement_rate=[0.2, 0.6])
+    summary = nonstationary.summarize(curves, config)
+    assert summary["normalized_loss_mean"].tolist() == pytest.approx([2.5])
+    assert summary["normalized_loss_std"].tolist() == pytest.approx([np.std([1.0, 4.0], ddof=1)])
+    assert summary["normalized_loss_end_std"].tolist() == pytest.approx([np.std([1.0, 4.0], ddof=1)])
+    assert summary["rate_std"].tolist() == pytest.approx([np.std([0.2, 0.6], ddof=1)])
+
+
+def test_the_phase_tables_cells_are_whole_phase_then_end() -> None:
+    """Two phases of windows 20, 20, 20 (the end: the last window): each cell reads "<whole phase> / <end>",
+    under "phase 1 (x1)", "phase 2 (x10)" (counted from 1, as the report's text)."""
+    config = Config(steps_per_phase=60, log_every=20, scales=(1.0, 10.0))
+    curves = _windows(
+        step=[20, 40, 60, 80, 100, 120], updates=20, phase=[0, 0, 0, 1, 1, 1], scale=[1.0] * 3 + [10.0] * 3,
+        loss=[3.0, 2.0, 1.0, 800.0, 500.0, 200.0], replacement_rate=[0.9, 0.6, 0.3, 0.5, 0.2, 0.05],
+    )  # fmt: skip
+    summary = nonstationary.summarize(curves, config)
+    table = nonstationary.phase_table(summary, config, "normalized_loss")
+    assert table.columns.tolist() == ["variant", "phase 1 (x1)", "phase 2 (x10)"]
+    assert table.values.tolist() == [["Adam", "2 / 1", "5 / 2"]]
+    rates = nonstationary.phase_table(summary, config, "rate")
+    assert rates.values.tolist() == [["Adam", "0.6 / 0.3", "0.25 / 0.05"]]
+    report = nonstationary.report([parse_variant("adam")], [0], config, summary)
+    assert "| variant | phase 1 (x1) | phase 2 (x10) |\n|---|---|---|\n| Adam | 2 / 1 | 5 / 2 |\n" in report
+    assert "| Adam | 0.6 / 0.3 | 0.25 / 0.05 |\n" in report
