@@ -10,8 +10,20 @@ import pytest
 import torch
 
 from sb3_damsgrad import PRESETS
+from sb3_damsgrad import rastrigin as rastrigin_module
 from sb3_damsgrad.__main__ import main
-from sb3_damsgrad.rastrigin import START, display_name, markdown_table, optimize, rastrigin, rastrigin_grad
+from sb3_damsgrad.rastrigin import (
+    START,
+    TunedVariant,
+    display_name,
+    markdown_table,
+    optimize,
+    rastrigin,
+    rastrigin_grad,
+    report,
+    results_table,
+    tune,
+)
 
 COLUMNS = ["variant", "lr", "k_dof", "final_x1", "final_x2", "final_distance", "final_loss", "reached"]
 
@@ -109,3 +121,30 @@ def test_bad_options_are_usage_errors(
         status = exit_.code
     assert status == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+def test_reached_is_of_the_final_point_and_closest_of_the_whole_path() -> None:
+    """A path through (0, 0) that ends at (1, 0): it came within 0 of the minimum at step 1 but did
+    not reach it (``reached`` is about where the run ends)."""
+    path = torch.tensor([[2.0, 0.0], [0.0, 0.0], [1.0, 0.0]], dtype=torch.float64)
+    result = TunedVariant("amsgrad", lr=0.1, k_dof=math.inf, trajectory=path, n_trials=1, n_reached=0)
+    assert result.closest == (0.0, 1)
+    row = results_table([result], steps=2).iloc[0]
+    assert (row["final_x1"], row["final_x2"], row["final_distance"]) == (1.0, 0.0, 1.0)
+    assert not row["reached"] and (row["closest_distance"], row["closest_step"]) == (0.0, 1)
+
+
+def test_trials_reached_counts_the_trials_that_ended_within_1e_3(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two trials end 5e-3 and 1e-4 from (0, 0): one of the two reached it (within 1e-3), the best one."""
+    ends = iter([5e-3, 1e-4, 1e-4])  # the two trials, then the best trial's trajectory again
+
+    def fake_optimize(variant: str, lr: float, k_dof: float | None, steps: int) -> torch.Tensor:
+        return torch.tensor([list(START), [next(ends), 0.0]], dtype=torch.float64)
+
+    monkeypatch.setattr(rastrigin_module, "optimize", fake_optimize)
+    result = tune("amsgrad", n_trials=2, steps=1)
+    assert (result.n_trials, result.n_reached, result.final_distance) == (2, 1, 1e-4)
+    table = results_table([result], steps=1)
+    assert table["reached"].tolist() == [True] and table["trials_reached"].tolist() == [1]
+    text = report(table, 2, 1, 0, (1e-3, 10.0), (0.1, 100.0))
+    assert text.splitlines()[-1].endswith("| yes | 0.0001 | 1 | 1/2 |")
