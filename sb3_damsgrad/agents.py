@@ -135,8 +135,11 @@ def swap_optimizer(
         for group in new.param_groups:
             group.update(_own_hyperparameters(cls, group, optimizer_kwargs, keep_loaded=type(old) is cls))
         recursive_setattr(model, name, new)
-    if any(name != ENTROPY_OPTIMIZER for name in todo):
-        _remember_in_policy(model, cls, optimizer_kwargs)
+    swapped_policy = [name for name in todo if name != ENTROPY_OPTIMIZER]
+    if swapped_policy:
+        # the live optimizers kept what they loaded (keep_loaded) where their class is unchanged: so do the policy's kwargs
+        same_class = model.policy.optimizer_class is cls and all(type(optimizers[name]) is cls for name in swapped_policy)
+        _remember_in_policy(model, cls, optimizer_kwargs, same_class)
     return todo
 
 
@@ -172,9 +175,20 @@ def _own_hyperparameters(
     return {"beta3": defaults["beta3"], "k_dof": defaults["k_dof"], **own}
 
 
-def _remember_in_policy(model: BaseAlgorithm, cls: type[torch.optim.Optimizer], optimizer_kwargs: dict[str, Any]) -> None:
-    """Make ``model.save`` record the new optimizer, so ``Algo.load`` rebuilds it (not Adam)."""
-    kept = {k: v for k, v in model.policy.optimizer_kwargs.items() if k in ("eps", "weight_decay", "betas")}
+def _remember_in_policy(
+    model: BaseAlgorithm, cls: type[torch.optim.Optimizer], optimizer_kwargs: dict[str, Any], same_class: bool
+) -> None:
+    """Make ``model.save`` record the new optimizer, so ``Algo.load`` rebuilds it (not Adam).
+
+    :param model: the agent whose policy optimizers were swapped
+    :param cls: the new optimizer class
+    :param optimizer_kwargs: the hyperparameters the swap was given
+    :param same_class: the policy's optimizers had ``cls`` already and kept their loaded hyperparameters:
+        the policy's kwargs keep theirs too (its ``beta3``, ``k_dof``, ...), under ``optimizer_kwargs``;
+        otherwise only Adam's ``eps``, ``weight_decay`` and ``betas`` carry over to the new class
+    """
+    old = model.policy.optimizer_kwargs
+    kept = dict(old) if same_class else {k: v for k, v in old.items() if k in ("eps", "weight_decay", "betas")}
     kwargs = {**kept, **optimizer_kwargs}
     model.policy.optimizer_class = cls
     model.policy.optimizer_kwargs = kwargs

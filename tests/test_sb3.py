@@ -224,6 +224,25 @@ def test_a_swap_to_the_class_an_optimizer_has_keeps_it_and_its_hyperparameters()
     assert model.actor.optimizer.param_groups[0]["beta3"] == 0.999
 
 
+def test_a_same_class_swap_keeps_the_policys_own_hyperparameters(tmp_path: Path) -> None:
+    """The live optimizers keep their loaded beta3 on a swap to their own class: the policy's kwargs must
+    say so too, or the entropy optimizer following the policy and Algo.load would get the preset's."""
+    model = make_model("sac", optimizer_class=TdAmsGrad, optimizer_kwargs=dict(beta3=0.999))
+    swap_optimizer(model, "td-amsgrad", include_entropy=False)
+    assert model.actor.optimizer.param_groups[0]["beta3"] == 0.999
+    assert model.policy.optimizer_kwargs == {"beta3": 0.999}
+    model.learn(16, callback=SwapOptimizerCallback("policy"))
+    assert model.ent_coef_optimizer.param_groups[0]["beta3"] == 0.999
+    swap_optimizer(model, "td-amsgrad", include_entropy=False, k_dof=2.0)  # new kwargs on top of the kept ones
+    assert model.policy.optimizer_kwargs == {"beta3": 0.999, "k_dof": 2.0}
+    model.save(tmp_path / "sac")
+    loaded = SAC.load(tmp_path / "sac", device="cpu")
+    assert loaded.policy_kwargs["optimizer_kwargs"] == {"beta3": 0.999, "k_dof": 2.0}
+    assert (loaded.actor.optimizer.param_groups[0]["beta3"], loaded.actor.optimizer.param_groups[0]["k_dof"]) == (0.999, 2.0)
+    swap_optimizer(model, "amsgrad", include_entropy=False)  # another class: its own beta3, not the old class's
+    assert model.policy.optimizer_kwargs == {} and model.actor.optimizer.param_groups[0]["beta3"] == 1.0
+
+
 def test_learning_rate_schedule_still_drives_lr() -> None:
     model = PPO("MlpPolicy", "Pendulum-v1", n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu",
                 learning_rate=lambda remaining: 1e-3 * remaining, policy_kwargs=dict(optimizer_class=TdAmsGrad))  # fmt: skip
