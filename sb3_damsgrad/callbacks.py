@@ -39,11 +39,12 @@ DAMSGRAD_OWN = ("beta3", "k_dof")
 
 def validate_log_freq(log_freq: Any) -> int:
     """``log_freq`` as an int, or a ``ValueError`` naming it unless it is a whole number >= 1 (a YAML's
-    ``1.0e+3`` is one).
+    ``1.0e+3`` is one, so is a whole numpy float of any precision).
 
     :param log_freq: record every this many environment steps
     """
-    whole = isinstance(log_freq, (int, np.integer)) or (isinstance(log_freq, float) and log_freq.is_integer())
+    floating = isinstance(log_freq, (float, np.floating))
+    whole = isinstance(log_freq, (int, np.integer)) or (floating and float(log_freq).is_integer())
     if not whole or isinstance(log_freq, bool) or log_freq < 1:
         raise ValueError(f"Invalid log_freq={log_freq!r}: it must be a whole number >= 1")
     return int(log_freq)

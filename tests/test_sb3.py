@@ -6,6 +6,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import pytest
 import torch
@@ -137,6 +138,9 @@ def test_swap_callback_names_a_misspelt_optimizer_or_attribute() -> None:
         (lambda: SwapOptimizerCallback("policy", optimizer_kwargs=dict(k_dof=-1)), "k_dof=-1"),
         (lambda: SwapOptimizerCallback(optimizer_kwargs=dict(foo=1)), "foo"),
         (lambda: VmaxReplacementCallback(log_freq=math.nan), "log_freq=nan"),
+        (lambda: VmaxReplacementCallback(log_freq=0), "log_freq=0"),
+        (lambda: VmaxReplacementCallback(log_freq=-1), "log_freq=-1"),
+        (lambda: VmaxReplacementCallback(log_freq=np.float32(1000.5)), "log_freq=np.float32"),
         (lambda: VmaxReplacementCallback(log_freq=1.5), "log_freq=1.5"),
         (lambda: VmaxReplacementCallback(log_freq=True), "log_freq=True"),
         (lambda: VmaxReplacementCallback(log_freq="100"), "log_freq='100'"),  # type: ignore[arg-type]
@@ -152,6 +156,9 @@ def test_callback_arguments_are_refused_by_name_when_built(make: Any, match: str
 
 def test_callback_arguments_a_yaml_may_give_are_taken() -> None:
     assert VmaxReplacementCallback(log_freq=1.0e3).log_freq == 1000  # YAML's 1.0e+3 is a float
+    for whole in (np.float16(1000.0), np.float32(1000.0), np.float64(1000.0), np.int32(1000)):  # e.g. from a numpy grid
+        callback = VmaxReplacementCallback(log_freq=whole)
+        assert callback.log_freq == 1000 and type(callback.log_freq) is int
     assert SwapOptimizerCallback(only={ENTROPY}).only == (ENTROPY,)  # as swap_optimizer takes any collection
 
 
