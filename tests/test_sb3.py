@@ -202,6 +202,10 @@ def test_swap_callback_takes_a_class_or_follows_the_policy() -> None:
     group = model.ent_coef_optimizer.param_groups[0]
     assert type(model.ent_coef_optimizer) is TdAmsGrad and (group["beta3"], group["k_dof"]) == (0.9995, 1.0)
     assert group["betas"] == (0.9, 0.999) and group["eps"] == 1e-8  # SB3's entropy Adam's, as before the swap
+    model = make_model("sac", optimizer_class=DAmsGrad, optimizer_kwargs=dict(beta3=0.99, k_dof=5.0))
+    model.learn(0, callback=SwapOptimizerCallback("policy", optimizer_kwargs={"beta3": 0.9}))
+    group = model.ent_coef_optimizer.param_groups[0]  # the callback's own kwargs win over the policy's
+    assert type(model.ent_coef_optimizer) is DAmsGrad and (group["beta3"], group["k_dof"]) == (0.9, 5.0)
     adam_agent = make_model("sac")  # e.g. one that rl_zoo3 -i loaded with the Adam it was saved with
     with pytest.raises(ValueError, match=r"follows the policy's optimizer, but this SAC's is Adam.*-optimize, add --gym-pa"):
         adam_agent.learn(0, callback=SwapOptimizerCallback("policy"))
@@ -412,6 +416,41 @@ def test_the_update_after_the_last_step_is_logged(tmp_path: Path, monkeypatch: p
     assert callback._watcher not in model.logger.output_formats  # gone with the training
 
 
+def test_the_record_at_training_end_leaves_out_windows_dumped_at_an_earlier_step(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SAC dumps at the episode end (Pendulum: step 200), which held the records at 100 and 200; the
+    record at training end (256) covers only the windows counted after that dump."""
+    windows = count_windows(monkeypatch)
+    model = make_model("sac", optimizer_class=TdAmsGrad)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(256, log_interval=1, callback=VmaxReplacementCallback(log_freq=100, track_every=1))
+    table = pd.read_csv(tmp_path / "progress.csv").dropna(subset=["damsgrad/actor_replacement_rate"])
+    assert len(windows) == 6 and table["time/total_timesteps"].to_list() == [200, 256]  # actor, critic at 100, 200, 256
+    for i, label in enumerate(("actor", "critic")):
+        (r1, t1), (r2, t2), (r3, t3) = windows[i::2]
+        expected = [(r1 + r2) / (t1 + t2), r3 / t3]  # the dump at 200, then the windows after it only
+        assert table[f"damsgrad/{label}_replacement_rate"].to_list() == pytest.approx(expected, rel=1e-12)
+
+
+def test_nothing_counted_after_a_dump_at_the_last_step_records_nothing_more(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SAC dumps at step 200 and trains once more, on steps that track_every does not count: the
+    record at training end has no window of its own and repeats nothing of the dumped ones."""
+    windows = count_windows(monkeypatch)
+    model = make_model("sac", optimizer_class=TdAmsGrad)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    # optimizer steps 0-15 before the record at 100, 16-39 before the one at 200, then 40 and 41: counted are 0 and 30
+    model.learn(200, log_interval=1, callback=VmaxReplacementCallback(log_freq=100, track_every=30))
+    assert len(windows) == 4 and model.actor.optimizer._steps_taken == 42
+    table = pd.read_csv(tmp_path / "progress.csv")
+    assert table["time/total_timesteps"].to_list() == [200]
+    for i, label in enumerate(("actor", "critic")):
+        (r1, t1), (r2, t2) = windows[i::2]
+        assert table[f"damsgrad/{label}_replacement_rate"].item() == pytest.approx((r1 + r2) / (t1 + t2), rel=1e-12)
+
+
 def test_records_between_two_dumps_are_merged(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """SB3's logger keeps one value per key until it dumps: with log_freq far below the dump interval
     the dumped rate covers every window since the previous dump, not only the last one."""
@@ -485,6 +524,8 @@ def test_a_swap_from_adam_with_another_beta2_ends_at_the_adam_end() -> None:
     model.learn(64)
     swap_optimizer(model, "t-adam")
     assert all(opt.param_groups[0]["beta3"] == 0.99 for opt in (model.actor.optimizer, model.critic.optimizer))
+    # Adam's betas carry over to the new class in the policy's kwargs, which Algo.load rebuilds from
+    assert model.policy.optimizer_kwargs == {"betas": (0.9, 0.99)} == model.policy_kwargs["optimizer_kwargs"]
 
 
 def test_a_swap_of_part_of_a_policy_is_refused_before_anything_changes() -> None:
@@ -494,6 +535,19 @@ def test_a_swap_of_part_of_a_policy_is_refused_before_anything_changes() -> None
         swap_optimizer(model, "td-amsgrad", only=("actor.optimizer",))
     assert type(model.actor.optimizer) is torch.optim.Adam and model.policy.optimizer_class is torch.optim.Adam
     assert swap_optimizer(model, "td-amsgrad", only=("ent_coef_optimizer",)) == ["ent_coef_optimizer"]
+
+
+def test_an_entropy_only_swap_leaves_the_policys_optimizer_alone(tmp_path: Path) -> None:
+    """The policy's optimizer_class is what Algo.load rebuilds the actor and critic with: a swap of the
+    entropy optimizer alone must not make an Adam agent's policy a td-AmsGrad one."""
+    model = make_model("sac")
+    assert swap_optimizer(model, "td-amsgrad", only=ENTROPY) == [ENTROPY]
+    assert model.policy.optimizer_class is torch.optim.Adam and model.policy.optimizer_kwargs == {}
+    assert "optimizer_class" not in model.policy_kwargs and "optimizer_kwargs" not in model.policy_kwargs
+    model.save(tmp_path / "sac")
+    loaded = SAC.load(tmp_path / "sac", device="cpu")
+    assert loaded.policy.optimizer_class is torch.optim.Adam
+    assert type(loaded.actor.optimizer) is torch.optim.Adam and type(loaded.critic.optimizer) is torch.optim.Adam
 
 
 def test_a_swap_from_rmsprop_is_refused_by_name_with_nothing_changed() -> None:
