@@ -133,6 +133,8 @@ def test_a_trials_params_convert_to_damsgrad(algo: str) -> None:
     # beta3 from beta2 = 0.999 up: below it every beta3 is the same optimizer (Adam's second momentum)
     space = trial.distributions["one_minus_beta3"]
     assert (space.low, space.high, space.log) == (1e-6, pytest.approx(1e-3, rel=1e-12), True)
+    k_dof = trial.distributions["k_dof"]  # from heavy tails (0.1) to near Adam's Gaussian momentum (100)
+    assert (type(k_dof), k_dof.low, k_dof.high, k_dof.log) == (optuna.distributions.FloatDistribution, 0.1, 100.0, True)
     kwargs = converted["policy_kwargs"]
     assert kwargs["optimizer_class"] is DAmsGrad
     eps = {"eps": 1e-5} if algo == "ppo" else {}
@@ -140,6 +142,24 @@ def test_a_trials_params_convert_to_damsgrad(algo: str) -> None:
     assert kwargs == sampled["policy_kwargs"]  # the trial re-trains with what it was tuned with
     converter = hyperparams_opt.HYPERPARAMS_CONVERTER[algo]
     assert getattr(converter, "damsgrad", False) and not getattr(converter.__wrapped__, "damsgrad", False)  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize(("algo", "own_keys"), [("td3", {"net_arch"}), ("ppo", {"net_arch", "activation_fn"})])
+def test_a_wrapped_sampler_keeps_rl_zoo3s_policy_kwargs(algo: str, own_keys: set[str]) -> None:
+    """The optimizer is added to the policy_kwargs rl_zoo3's own sampler returned, which keep every key."""
+    from sb3_damsgrad import DAmsGrad, tuning
+
+    tuning.install()
+    trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
+    sampler = hyperparams_opt.HYPERPARAMS_SAMPLER[algo]
+    sampled = sampler(trial, 1, 1, {"using_her_replay_buffer": False})
+    own = sampler.__wrapped__(optuna.trial.FixedTrial(trial.params), 1, 1, {"using_her_replay_buffer": False})  # type: ignore[attr-defined]
+    assert set(own["policy_kwargs"]) == own_keys
+    optimizer_kwargs = {**({"eps": 1e-5} if algo == "ppo" else {}), "beta3": 1 - trial.params["one_minus_beta3"],
+                        "k_dof": trial.params["k_dof"]}  # fmt: skip
+    expected = {**own["policy_kwargs"], "optimizer_class": DAmsGrad, "optimizer_kwargs": optimizer_kwargs}
+    assert sampled["policy_kwargs"] == expected
+    assert {k: v for k, v in sampled.items() if k != "policy_kwargs"} == {k: v for k, v in own.items() if k != "policy_kwargs"}
 
 
 def test_a_trial_with_half_of_damsgrads_params_is_refused() -> None:
