@@ -1,12 +1,19 @@
-"""What both benchmark scripts print about the machine they ran on."""
+"""What the benchmark scripts print about the machine, the code and the command they ran."""
 
 from __future__ import annotations
 
+import hashlib
 import os
 import platform
+import shlex
+import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
+
+#: the modules of ``sb3_damsgrad`` the benchmarks run (their hash goes into the reports)
+MEASURED_MODULES = ("optimizer.py", "presets.py", "callbacks.py", "agents.py")
 
 
 def usable_cores() -> set[int]:
@@ -47,3 +54,38 @@ def system_lines(with_load: bool = False) -> list[str]:
         except OSError:
             pass
     return [cpu, f"- torch {torch.__version__}, Python {platform.python_version()}, {platform.system()} {platform.release()}"]
+
+
+def source_fingerprint() -> str:
+    """A short hash of the measured ``sb3_damsgrad`` modules, to tell which code state a report measured.
+
+    :return: 12 hexadecimal digits
+    """
+    import sb3_damsgrad  # here: the scripts put a checkout on sys.path first where the package is not installed
+
+    digest = hashlib.sha256()
+    package = Path(sb3_damsgrad.__file__).parent
+    for name in MEASURED_MODULES:
+        path = package / name
+        digest.update(name.encode())
+        digest.update(path.read_bytes() if path.exists() else b"")
+    return digest.hexdigest()[:12]
+
+
+def code_line() -> str:
+    """A markdown bullet line: the package version and the hash of the measured modules.
+
+    :return: the line
+    """
+    import sb3_damsgrad
+
+    return f"- sb3-damsgrad {sb3_damsgrad.__version__} (sha256 of {', '.join(MEASURED_MODULES)}: {source_fingerprint()})"
+
+
+def command_line(argv: Sequence[str] | None) -> str:
+    """The command that ran the script, as a shell takes it.
+
+    :param argv: the arguments the script's ``main`` was given (``None``: ``sys.argv[1:]``)
+    :return: e.g. ``python benchmarks/step_time.py --rounds 9``
+    """
+    return "python " + shlex.join([sys.argv[0], *(sys.argv[1:] if argv is None else argv)])

@@ -19,7 +19,7 @@ small ``learning_starts`` so that the timed part is training:
 Every model is built once with the same seed and warmed up with one ``learn`` call (which also takes
 the random ``learning_starts`` steps). Then every round calls
 ``model.learn(--steps, reset_num_timesteps=False, callback=...)`` once per contender, in an order
-rotated by one each round (interleaved, so load from other processes hits all contenders alike),
+shuffled afresh each round (interleaved, so load from other processes hits all contenders alike),
 timed with ``time.perf_counter``: ``fps = environment steps / seconds``. The table gives the median fps
 over rounds and, per contender, the median over rounds of its fps ratio to ``sb3-adam`` (and to
 ``td-amsgrad``) *measured in the same round*. The same numbers are also given from the process's CPU
@@ -59,10 +59,9 @@ from __future__ import annotations
 import argparse
 import cProfile
 import gc
-import hashlib
 import io
 import pstats
-import shlex
+import random
 import statistics
 import sys
 import time
@@ -80,12 +79,11 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Conve
 from torch.optim import Optimizer
 
 try:
-    import sb3_damsgrad
+    import sb3_damsgrad  # noqa: F401
 except ModuleNotFoundError:  # run from a checkout where the package is not installed
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    import sb3_damsgrad
 
-from machine import system_lines  # benchmarks/ is on sys.path when a script in it runs
+from machine import code_line, command_line, system_lines  # benchmarks/ is on sys.path when a script in it runs
 
 from sb3_damsgrad import DAmsGrad, SwapOptimizerCallback, TdAmsGrad, VmaxReplacementCallback, agent_optimizers
 from sb3_damsgrad import optimizer as damsgrad_module
@@ -278,31 +276,39 @@ class Throughput:
         return statistics.median(self.ratios(contender, baseline, clock))
 
 
-def rotated(names: Sequence[str], shift: int) -> list[str]:
-    """The names rotated left by ``shift`` (so every name takes every position in turn).
+def shuffled_rounds(names: Sequence[str], rounds: int, seed: int) -> list[list[str]]:
+    """The order of the contenders in each round, shuffled afresh every round (so that no contender
+    always follows the same one, whose leftovers in caches or the allocator would then weigh on it alone).
 
-    :param names: the names in their base order
-    :param shift: how far to rotate
-    :return: the rotated list
+    :param names: the contenders
+    :param rounds: number of rounds
+    :param seed: seed of the shuffles
+    :return: one order per round
     """
-    k = shift % len(names)
-    return [*names[k:], *names[:k]]
+    rng = random.Random(seed)
+    orders = []
+    for _ in range(rounds):
+        order = list(names)
+        rng.shuffle(order)
+        orders.append(order)
+    return orders
 
 
-def benchmark(models: dict[str, SAC], configs: dict[str, Contender], *, rounds: int, steps: int) -> Throughput:
+def benchmark(models: dict[str, SAC], configs: dict[str, Contender], *, rounds: int, steps: int, seed: int = 0) -> Throughput:
     """Time every contender over interleaved rounds of ``learn`` calls.
 
     :param models: the warmed-up agents by contender name
     :param configs: the contenders by name
     :param rounds: number of rounds
     :param steps: environment steps per contender per round
+    :param seed: seed of the rounds' order
     :return: the per-round results
     """
     results = Throughput(steps)
     names = list(models)
-    for index in range(rounds):
+    for index, order in enumerate(shuffled_rounds(names, rounds, seed)):
         fps = {}
-        for name in rotated(names, index):
+        for name in order:
             model = models[name]
             episodes = model._episode_num
             callbacks = configs[name].callbacks()
@@ -356,7 +362,6 @@ BREAKDOWN_ROWS: tuple[tuple[str, str], ...] = (
     ("sample_action", "&nbsp;&nbsp;policy action (_sample_action)"),
     ("env.step", "&nbsp;&nbsp;env.step"),
     ("callback.step", "&nbsp;&nbsp;callbacks: update_locals + on_step"),
-    ("record", "&nbsp;&nbsp;&nbsp;&nbsp;VmaxReplacementCallback.record"),
     ("train", "train"),
     ("optimizers", "&nbsp;&nbsp;optimizer.step, all"),
     ("actor.optimizer", "&nbsp;&nbsp;&nbsp;&nbsp;actor.optimizer.step"),
@@ -364,6 +369,8 @@ BREAKDOWN_ROWS: tuple[tuple[str, str], ...] = (
     ("ent_coef_optimizer", "&nbsp;&nbsp;&nbsp;&nbsp;ent_coef_optimizer.step"),
     ("count", "&nbsp;&nbsp;&nbsp;&nbsp;of which _count_replacements"),
     ("callback.start_end", "callbacks: on_training_start + on_training_end"),
+    # not nested in one row: its records at steps are in the per-step row, the one at training end in the row above
+    ("record", "VmaxReplacementCallback records (within the two callback rows)"),
 )
 OPTIMIZER_KEYS = ("actor.optimizer", "critic.optimizer", "ent_coef_optimizer")
 
@@ -414,7 +421,8 @@ def instrument(model: SAC, callback: BaseCallback, clock: Clock) -> Callable[[],
     children = callback.callbacks if isinstance(callback, CallbackList) else []
     for child in children:
         if isinstance(child, VmaxReplacementCallback):
-            _set_attribute(child, "record", clock.wrap("record", child.record), undo)
+            # _record: the records at steps (through record) and the one at training end
+            _set_attribute(child, "_record", clock.wrap("record", child._record), undo)
 
     def remove() -> None:
         for restore in reversed(undo):
@@ -453,7 +461,7 @@ def profile_once(model: SAC, contender: Contender, steps: int) -> dict[str, tupl
 
 
 def profile_breakdown(
-    models: dict[str, SAC], configs: dict[str, Contender], *, rounds: int, steps: int
+    models: dict[str, SAC], configs: dict[str, Contender], *, rounds: int, steps: int, seed: int = 0
 ) -> dict[str, dict[str, tuple[float, int]]]:
     """Median over interleaved instrumented rounds of :func:`profile_once`.
 
@@ -461,12 +469,13 @@ def profile_breakdown(
     :param configs: the contenders by name
     :param rounds: number of instrumented rounds
     :param steps: environment steps per contender per round
+    :param seed: seed of the rounds' order
     :return: per contender, ``{key: (median milliseconds per 1000 steps, calls per 1000 steps)}``
     """
     samples: dict[str, list[dict[str, tuple[float, int]]]] = {name: [] for name in models}
     names = list(models)
-    for index in range(rounds):
-        for name in rotated(names, index):
+    for index, order in enumerate(shuffled_rounds(names, rounds, seed)):
+        for name in order:
             samples[name].append(profile_once(models[name], configs[name], steps))
         print(f"profile round {index + 1}/{rounds} done", flush=True)
     medians: dict[str, dict[str, tuple[float, int]]] = {}
@@ -573,24 +582,6 @@ def _package_version(name: str) -> str:
         return "?"
 
 
-#: the modules of ``sb3_damsgrad`` that the benchmark runs (their hash goes into the report)
-MEASURED_MODULES = ("optimizer.py", "presets.py", "callbacks.py", "agents.py")
-
-
-def source_fingerprint() -> str:
-    """A short hash of the measured ``sb3_damsgrad`` modules, to tell which code state a report measured.
-
-    :return: 12 hexadecimal digits
-    """
-    digest = hashlib.sha256()
-    package = Path(sb3_damsgrad.__file__).parent
-    for name in MEASURED_MODULES:
-        path = package / name
-        digest.update(name.encode())
-        digest.update(path.read_bytes() if path.exists() else b"")
-    return digest.hexdigest()[:12]
-
-
 def machine_info(flush_denormal: bool = False) -> list[str]:
     """Lines describing the machine and the software.
 
@@ -601,7 +592,7 @@ def machine_info(flush_denormal: bool = False) -> list[str]:
         *system_lines(with_load=True),
         f"- stable-baselines3 {_package_version('stable-baselines3')}, gymnasium {_package_version('gymnasium')}, "
         f"pybullet {_package_version('pybullet')}, pybullet-envs-gymnasium {_package_version('pybullet-envs-gymnasium')}",
-        f"- sb3-damsgrad {sb3_damsgrad.__version__} (sha256 of {', '.join(MEASURED_MODULES)}: {source_fingerprint()})",
+        code_line(),
         f"- torch threads: {torch.get_num_threads()}, dtype float32, device cpu, flush denormals: "
         f"{'on' if flush_denormal else 'off'}",
     ]
@@ -642,7 +633,7 @@ def format_table(results: Throughput, models: dict[str, SAC]) -> list[str]:
         cells = [name]
         for clock in CLOCKS:
             ratios = sorted(results.ratios(name, BASELINE, clock))
-            q1, _, q3 = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else (ratios[0],) * 3
+            q1, _, q3 = statistics.quantiles(ratios, n=4, method="inclusive") if len(ratios) > 1 else (ratios[0],) * 3
             vs_td = f"{results.ratio(name, TD, clock):.3f}" if name in (TD_CALLBACK, TD_VMAX_CALLBACK) and TD in names else "-"
             cells += [
                 f"{results.median_fps(name, clock):.1f}",
@@ -714,12 +705,15 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     for option in ("rounds", "steps", "warmup", "learning_starts", "profile_rounds", "threads"):
         value = getattr(args, option)
-        if value < (0 if option in ("rounds", "learning_starts") else 1):
-            parser.error(f"--{option.replace('_', '-')} must be positive")
+        least = 0 if option in ("rounds", "learning_starts") else 1
+        if value < least:
+            parser.error(f"--{option.replace('_', '-')} must be >= {least}")
     if args.warmup <= args.learning_starts:
         parser.error("--warmup must exceed --learning-starts, so that the warm-up trains too")
     if args.rounds == 0 and not (args.profile or args.cprofile):
         parser.error("--rounds 0 needs --profile or --cprofile")
+    if args.profile and not {TD, TD_CALLBACK} <= {BASELINE, *args.contenders}:
+        parser.error(f"--profile compares {TD_CALLBACK} with {TD}: give both in --contenders")
     return args
 
 
@@ -735,7 +729,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     flush_denormal = bool(args.flush_denormal and torch.set_flush_denormal(True))
     if args.flush_denormal and not flush_denormal:
         print("note: --flush-denormal is not supported on this CPU; running without it")
-    command = "python " + shlex.join([sys.argv[0], *(sys.argv[1:] if argv is None else argv)])
+    command = command_line(argv)
     configs = {name: c for name, c in contenders().items() if name == BASELINE or name in args.contenders}
     report = ["## SAC training throughput", "", *machine_info(flush_denormal), f"- command: `{command}`", ""]
     print("\n".join(report), flush=True)
@@ -745,7 +739,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         fps = learn(models[name], contender.callbacks(), args.warmup, first=True)
         print(f"warm-up {name}: {args.warmup} steps at {fps['wall']:.1f} fps ({fps['cpu']:.1f} on CPU time)", flush=True)
     if args.rounds:
-        results = benchmark(models, configs, rounds=args.rounds, steps=args.steps)
+        results = benchmark(models, configs, rounds=args.rounds, steps=args.steps, seed=args.seed)
         table = ["", *format_table(results, models), ""]
         print("\n".join(table), flush=True)
         report += table
@@ -754,8 +748,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             targets = ["### targets", "", *verdicts, ""]
             print("\n".join(targets), flush=True)
             report += targets
-    if args.profile and TD in configs and TD_CALLBACK in configs:
-        medians = profile_breakdown(models, configs, rounds=args.profile_rounds, steps=args.steps)
+    if args.profile:
+        medians = profile_breakdown(models, configs, rounds=args.profile_rounds, steps=args.steps, seed=args.seed)
         lines = ["", *format_breakdown(medians, args.profile_rounds, args.steps), ""]
         print("\n".join(lines), flush=True)
         report += lines

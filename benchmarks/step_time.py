@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from machine import system_lines  # benchmarks/ is on sys.path when a script in it runs
+from machine import code_line, command_line, system_lines  # benchmarks/ is on sys.path when a script in it runs
 from torch.optim import Adam, Optimizer
 
 try:
@@ -346,7 +346,7 @@ def format_table(timings: Timings) -> list[str]:
     ]
     for label in timings.per_round:
         ratios = sorted(timings.ratios(label, FUSED_BASELINE))
-        q1, _, q3 = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else (ratios[0],) * 3
+        q1, _, q3 = statistics.quantiles(ratios, n=4, method="inclusive") if len(ratios) > 1 else (ratios[0],) * 3
         lines.append(
             f"| {label} | {1e6 * timings.median_time(label):,.1f} | {timings.ratio(label, FUSED_BASELINE):.3f} "
             f"| {timings.ratio(label, FOREACH_BASELINE):.3f} | {q1:.2f}-{q3:.2f} |"
@@ -438,8 +438,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     for option in ("rounds", "steps", "warmup", "threads"):
         value = getattr(args, option)
-        if value is not None and value < (0 if option == "warmup" else 1):
-            parser.error(f"--{option} must be positive")
+        least = 0 if option == "warmup" else 1
+        if value is not None and value < least:
+            parser.error(f"--{option} must be >= {least}")
     return args
 
 
@@ -458,7 +459,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     device = torch.device(args.device)
     shapes_by_set = param_sets()
     factories = contenders()
-    report = ["## DAmsGrad step time", "", *machine_info(device), ""]
+    report = ["## DAmsGrad step time", "", *machine_info(device), code_line(), f"- command: `{command_line(argv)}`", ""]
     print("\n".join(report), flush=True)
     results: dict[str, Timings] = {}
     for name in args.sizes:

@@ -22,6 +22,7 @@ from collections.abc import Callable
 from typing import Any
 
 import torch
+from machine import code_line, command_line  # benchmarks/ is on sys.path when a script in it runs
 
 # this folder's step-time benchmark, for the same tensors and contenders
 from step_time import (
@@ -126,6 +127,8 @@ def main() -> None:
     interleaved_rounds(list(timers), args.rounds, 0, run_timed)
     if args.compiled:
         per_round[FLOOR] = [a + b for a, b in zip(per_round[DEFAULT], per_round["one-pass reduction"])]
+    print(command_line(None))
+    print(code_line().removeprefix("- "))
     print(f"mlp-10M ({timings.numel:,} parameters), {args.rounds} rounds x {args.steps} steps")
     for name in per_round:
         # as in step_time.py: the median of the per-round ratios, each against the same round's baseline
