@@ -84,6 +84,7 @@ except ModuleNotFoundError:  # run from a checkout where the package is not inst
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from machine import code_line, command_line, system_lines  # benchmarks/ is on sys.path when a script in it runs
+from verdict import verdict
 
 from sb3_damsgrad import DAmsGrad, SwapOptimizerCallback, TdAmsGrad, VmaxReplacementCallback, agent_optimizers
 from sb3_damsgrad import optimizer as damsgrad_module
@@ -669,9 +670,8 @@ def check_targets(results: Throughput) -> list[str]:
         for contender, baseline, why in targets:
             if contender not in results.contenders or baseline not in results.contenders:
                 continue
-            ratio = results.ratio(contender, baseline, clock)
-            verdict = "PASS" if ratio >= TARGET_RATIO else "FAIL"
-            lines.append(f"{verdict} {contender} fps >= {TARGET_RATIO:.2f}x {baseline} ({why}), {clock} clock: {ratio:.3f}x")
+            what = f"{contender} fps >= {TARGET_RATIO:.2f}x {baseline} ({why}), {clock} clock"
+            lines.append(verdict(what, results.ratios(contender, baseline, clock), TARGET_RATIO, at_most=False))
     return lines
 
 

@@ -38,6 +38,7 @@ from pathlib import Path
 import torch
 from machine import code_line, command_line, system_lines  # benchmarks/ is on sys.path when a script in it runs
 from torch.optim import Adam, Optimizer
+from verdict import verdict
 
 try:
     from sb3_damsgrad import DAmsGrad
@@ -368,8 +369,7 @@ def check_targets(results: dict[str, Timings]) -> list[str]:
         if size not in results:
             lines.append(f"SKIP {what} (not run)")
             continue
-        ratio = results[size].ratio(contender, baseline)
-        lines.append(f"{'PASS' if ratio <= limit else 'FAIL'} {what}: {ratio:.3f}x")
+        lines.append(verdict(what, results[size].ratios(contender, baseline), limit, at_most=True))
     return lines
 
 

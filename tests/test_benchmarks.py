@@ -49,3 +49,26 @@ def test_td_breakdown_prints_every_part(tmp_path: Path) -> None:
     printed = run_script("td_breakdown.py", "--rounds", "1", "--steps", "1", cwd=tmp_path)
     for part in ("torch AMSGrad fused", "DAmsGrad default", "td-AmsGrad default", "td-AmsGrad reduction", "read g, m, v once"):
         assert part in printed
+
+
+def test_a_verdict_says_when_its_rounds_cannot_tell_the_median_from_the_limit() -> None:
+    sys.path.insert(0, str(BENCHMARKS))
+    try:
+        from verdict import median_ci, verdict
+    finally:
+        sys.path.remove(str(BENCHMARKS))
+    clear = [0.90, 0.91, 0.92, 0.93, 0.94]
+    line = verdict("x <= 1.00x y", clear, 1.0, at_most=True)
+    low, high = median_ci(clear)
+    assert 0.90 <= low <= 0.92 <= high <= 0.94  # medians of resamples of the five
+    assert line == f"PASS x <= 1.00x y: 0.920x (95% CI of the median over 5 rounds {low:.3f}-{high:.3f})"
+    # the median passes, but rounds this spread cannot tell it from the limit
+    spread = [0.80, 0.95, 0.99, 1.10, 1.20]
+    line = verdict("x <= 1.00x y", spread, 1.0, at_most=True)
+    assert line.startswith("PASS x <= 1.00x y: 0.990x (") and line.endswith(
+        "which holds the limit: within the noise of these rounds)"
+    )
+    assert verdict("fps >= 0.98x", spread, 0.98, at_most=False).startswith("PASS fps >= 0.98x: 0.990x")
+    assert verdict("fps >= 1.00x", clear, 1.0, at_most=False).startswith("FAIL fps >= 1.00x: 0.920x")
+    low, high = median_ci(spread)
+    assert (low, high) == median_ci(spread) and 0.80 <= low <= 0.99 <= high <= 1.20
