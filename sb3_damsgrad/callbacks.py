@@ -145,6 +145,19 @@ class VmaxReplacementCallback(BaseCallback):
             # callback looked; no optimizer has stepped before the first environment step
             self._looked_again = True
             self._find_optimizers()
+            # an Adam whose groups hold beta3 loaded a DAmsGrad's state: SB3 rebuilt it as Adam on load
+            stale = {
+                name: type(opt).__name__
+                for name, opt in agent_optimizers(self.model).items()
+                if not isinstance(opt, DAmsGrad) and any("beta3" in group for group in opt.param_groups)
+            }
+            if stale:
+                warnings.warn(
+                    f"VmaxReplacementCallback: {stale} of this {type(self.model).__name__} hold a DAmsGrad's state, "
+                    "as SB3 rebuilds the entropy optimizer with torch's Adam when it loads an agent: they step as "
+                    "Adam and are not tracked. Pass SwapOptimizerCallback() to learn to continue them with d-AmsGrad",
+                    stacklevel=2,
+                )
             if not self.optimizers:
                 found = {name: type(opt).__name__ for name, opt in agent_optimizers(self.model).items()}
                 warnings.warn(
@@ -338,6 +351,15 @@ class SwapOptimizerCallback(BaseCallback):
             )
         todo = tuple(name for name, opt in optimizers.items() if name in self.only and type(opt) is not cls)
         self.swapped = swap_optimizer(self.model, cls, only=todo, **kwargs) if todo else []
+        absent = [name for name in self.only if name not in optimizers]
+        others = {name: type(opt).__name__ for name, opt in optimizers.items() if not isinstance(opt, DAmsGrad)}
+        if absent and not todo and others:
+            # e.g. an on-policy agent, whose policy optimizer this callback leaves to policy_kwargs by default
+            warnings.warn(
+                f"SwapOptimizerCallback: this {type(self.model).__name__} has no {absent}, so nothing was swapped, "
+                f"and {others} stay as they are: set optimizer_class in policy_kwargs, or give only={sorted(others)}",
+                stacklevel=2,
+            )
         if self.verbose >= 1:
             print(f"SwapOptimizerCallback: {self.swapped or 'nothing to swap'} -> {cls.__name__}")
 

@@ -483,9 +483,11 @@ def interval_estimates(score_dict: dict[str, Any], func: Callable[..., np.ndarra
     try:
         for name, scores in score_dict.items():
             np.random.seed(seed)
-            point, interval = rly.get_interval_estimates(
-                {name: scores}, func, reps=reps, random_state=np.random.RandomState(seed)
-            )
+            with warnings.catch_warnings():  # arch's, about the random_state rliable passes on
+                warnings.filterwarnings("ignore", "random_state is deprecated", FutureWarning)
+                point, interval = rly.get_interval_estimates(
+                    {name: scores}, func, reps=reps, random_state=np.random.RandomState(seed)
+                )
             points.update(point)
             intervals.update(interval)
         return points, intervals

@@ -558,3 +558,34 @@ def test_a_swap_from_rmsprop_is_refused_by_name_with_nothing_changed() -> None:
     with pytest.raises(ValueError, match="RMSprop, whose state has no Adam moments"):
         swap_optimizer(model, "td-amsgrad")
     assert model.policy.optimizer is before and model.policy.optimizer_class is torch.optim.RMSprop
+
+
+def test_the_rate_callback_warns_of_an_adam_holding_a_damsgrads_state_after_load(tmp_path: Path) -> None:
+    """SB3 rebuilds the entropy optimizer with torch's Adam on load: without SwapOptimizerCallback it
+    continues as Adam, untracked, though it holds td-AmsGrad's state."""
+    model = make_model("sac", optimizer_class=TdAmsGrad)
+    model.learn(64, callback=[SwapOptimizerCallback(), VmaxReplacementCallback(log_freq=32)])
+    model.save(tmp_path / "sac")
+    loaded = SAC.load(tmp_path / "sac", env=model.get_env(), device="cpu")
+    assert type(loaded.ent_coef_optimizer) is torch.optim.Adam
+    with pytest.warns(UserWarning, match=r"\{'ent_coef_optimizer': 'Adam'\} of this SAC hold a DAmsGrad's state"):
+        loaded.learn(32, callback=VmaxReplacementCallback(log_freq=32), reset_num_timesteps=False)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # swapped again: nothing to warn of
+        loaded.learn(32, callback=[SwapOptimizerCallback(), VmaxReplacementCallback(log_freq=32)], reset_num_timesteps=False)
+    assert type(loaded.ent_coef_optimizer) is TdAmsGrad
+
+
+def test_the_swap_callback_warns_when_an_agent_has_nothing_it_swaps_by_default() -> None:
+    model = make_model("ppo")  # no entropy optimizer, and a policy left to policy_kwargs
+    with pytest.warns(
+        UserWarning, match=r"no \['ent_coef_optimizer'\], so nothing was swapped, and \{'policy.optimizer': 'Adam'\}"
+    ):
+        model.learn(64, callback=SwapOptimizerCallback())
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a td-AmsGrad policy: nothing else to swap, nothing to warn of
+        make_model("ppo", optimizer_class=TdAmsGrad).learn(64, callback=SwapOptimizerCallback())
