@@ -305,8 +305,9 @@ def benchmark(models: dict[str, SAC], configs: dict[str, Contender], *, rounds: 
     :param seed: seed of the rounds' order
     :return: the per-round results
     """
-    results = Throughput(steps)
     names = list(models)
+    # the tables list the contenders in the order they were built, whatever order each round ran them in
+    results = Throughput(steps, episodes={name: [] for name in names})
     for index, order in enumerate(shuffled_rounds(names, rounds, seed)):
         fps = {}
         for name in order:
