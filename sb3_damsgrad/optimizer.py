@@ -21,6 +21,7 @@ and picks the path.
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 from collections.abc import Callable, Iterator, Sequence
@@ -52,6 +53,8 @@ __all__ = [
 
 #: the hyperparameters each param group carries, beside ``params``
 _GROUP_KEYS = ("lr", "betas", "beta3", "eps", "weight_decay", "k_dof")
+#: the param-group keys that choose how a group steps, not what it computes: a loaded state keeps this optimizer's
+_PATH_KEYS = ("foreach", "fused", "compiled")
 #: the param-group keys of torch.optim.Adam that DAmsGrad has no use for (checked, then dropped, on load)
 _ADAM_ONLY_KEYS = ("amsgrad", "maximize", "capturable", "differentiable", "decoupled_weight_decay")
 
@@ -89,6 +92,8 @@ def validate_hyperparameters(group: dict[str, Any]) -> None:
     for flag in ("foreach", "fused"):
         if group.get(flag) not in (None, True, False):
             raise ValueError(f"Invalid {flag}={group[flag]!r}: it must be True, False or None")
+    if not isinstance(group.get("compiled", False), (bool, np.bool_)):
+        raise ValueError(f"Invalid compiled={group['compiled']!r}: it must be True or False")
     if group.get("foreach") and group.get("fused"):
         raise ValueError("foreach=True and fused=True cannot be set together")
     # (over the group's keys: dynamo, tracing a compiled step, fails on `key in group`)
@@ -200,6 +205,7 @@ class _Bucket:
     numels: list[int]
     host_steps: list[float]  # fused path: the values of state_steps, on the host (reading a GPU's would sync)
     contiguous: bool  # whether every parameter is contiguous
+    compiled: bool = False  # the group's `compiled`: large CPU tensors are reduced by _compiled_distance()
     counters: list[Tensor] = field(default_factory=list)
     counted_steps: int = 0
     scratch: Tensor | None = None
@@ -277,7 +283,8 @@ def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dty
     Small tensors are concatenated into flat buffers and reduced with one segmented sum: a handful
     of ops whatever their number. The others go through two reused scratch buffers; on the CPU chunk
     by chunk, since fresh temporaries the size of a large tensor cost more in page faults and memory
-    traffic than the arithmetic.
+    traffic than the arithmetic. With ``compiled``, CPU tensors larger than a chunk go through one
+    loop that inductor generates instead.
     """
     device = bucket.params[0].device
     if bucket.small is None:
@@ -301,6 +308,25 @@ def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dty
     sums = torch.empty(len(grads), dtype=acc_dtype, device=device)
     if small:
         sums.index_copy_(0, cast(Tensor, bucket.small_index), segment_sums)
+    if bucket.compiled and device.type == "cpu":
+        # tensors of a chunk or less take as few ops through the buffers as through the compiled loop
+        reduce = _compiled_distance()
+        for i in chunked:
+            if bucket.numels[i] > _CHUNK:
+                # contiguous: a strided input would compile another graph (eps, a float, compiles none)
+                vectors = [tensors[i].reshape(-1).contiguous() for tensors in (grads, bucket.exp_avgs, bucket.exp_avg_sqs)]
+                sums[i] = reduce(*vectors, eps, acc_dtype)
+        chunked = [i for i in chunked if bucket.numels[i] <= _CHUNK]
+        if not chunked:
+            return sums
+    _reduce_through_scratch(bucket, grads, chunked, sums, eps)
+    return sums
+
+
+def _reduce_through_scratch(bucket: _Bucket, grads: list[Tensor], chunked: list[int], sums: Tensor, eps: float) -> None:
+    """Write ``sum((g - m)^2 / (v + eps))`` of the tensors at ``chunked`` into ``sums``, chunk by chunk
+    through the bucket's two scratch buffers (see :func:`_squared_distances`)."""
+    device, acc_dtype = sums.device, sums.dtype
     # off the CPU a chunk is a whole tensor: there a kernel launch costs more than cache misses
     size = max(bucket.numels[i] for i in chunked)
     size = min(size, _CHUNK) if device.type == "cpu" else size
@@ -342,7 +368,35 @@ def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dty
             torch.div(diff, ratio, out=ratio)
             parts.append(torch.dot(diff, ratio))
         sums[i] = parts[0] if len(parts) == 1 else torch.stack(parts).sum()
-    return sums
+
+
+def _squared_distance(g: Tensor, m: Tensor, v: Tensor, eps: float, acc_dtype: torch.dtype) -> Tensor:
+    """``sum((g - m)^2 / (v + eps))`` of one tensor, computed in ``acc_dtype`` and summed in float64."""
+    diff = g.to(acc_dtype) - m.to(acc_dtype)
+    # a float64 sum: inductor's float32 sum of millions of elements is off by about 1e-5 relative
+    return (diff.square() / (v.to(acc_dtype) + eps)).sum(dtype=torch.float64).to(acc_dtype)
+
+
+@functools.cache
+def _compiled_distance() -> Callable[..., Tensor]:
+    """:func:`_squared_distance` as one loop that inductor generates (one read of ``g``, ``m`` and
+    ``v``, where torch's ops take four passes per chunk); one graph per dtype serves every size (dynamic
+    shapes). Not ``fullgraph``: past dynamo's recompile limit it runs eagerly, not fails mid-step."""
+    return torch.compile(_squared_distance, dynamic=True)
+
+
+def _check_compiles(dtype: torch.dtype, eps: float) -> None:
+    """Compile :func:`_compiled_distance` for CPU tensors of ``dtype``, or raise a ``RuntimeError``
+    saying why it cannot be (inductor needs a C++ compiler), before the step changes anything."""
+    # three tensors (dynamo guards on aliasing), of size 2 (it specializes sizes 0 and 1)
+    probes = [torch.zeros(2, dtype=dtype) for _ in range(3)]
+    try:
+        _compiled_distance()(*probes, eps, _accumulation_dtype(dtype))
+    except Exception as error:  # inductor's failures (no compiler, a broken toolchain) share no type
+        raise RuntimeError(
+            f"compiled=True: torch.compile could not build t-Adam's reduction on this machine "
+            f"({type(error).__name__}: {error}); inductor needs a working C++ compiler (or use compiled=False)"
+        ) from error
 
 
 #: the half-precision dtypes, whose foreach ops round a Python scalar and whose t-momentum accumulates in float32
@@ -641,6 +695,13 @@ class DAmsGrad(Optimizer):
         CUDA with ``k_dof = inf`` only), ``False`` rules it out; ``None`` with ``foreach=None`` picks it
         wherever the kernel takes the parameters on CPU and CUDA (real floating point tensors without
         gaps in memory), else foreach
+    :param compiled: with a finite ``k_dof``, on the foreach and fused paths, reduce each CPU tensor of
+        more than 65,536 elements (t-Adam's ``sum((g - m)^2 / (v + eps))``) in one loop that
+        ``torch.compile`` generates instead of four torch ops per chunk: the fastest td-AmsGrad on
+        large CPU models, summed in float64. The first step compiles it (seconds; inductor caches it
+        on disk) and needs what inductor needs, a C++ compiler: where it fails, that step raises a
+        ``RuntimeError`` before changing anything. Off by default, as torch's optimizers never compile
+        unasked
     :param track_replacements: count how often ``v_max`` is replaced by ``v_t``, for
         :meth:`replacement_rate`; also settable later as the attribute of that name (the SB3
         callback :class:`~sb3_damsgrad.VmaxReplacementCallback` turns it on). Off by default because
@@ -661,6 +722,7 @@ class DAmsGrad(Optimizer):
         *,
         foreach: bool | None = None,
         fused: bool | None = None,
+        compiled: bool = False,
         track_replacements: bool = False,
         track_every: int = 1,
     ) -> None:
@@ -673,6 +735,7 @@ class DAmsGrad(Optimizer):
             k_dof=float(k_dof) if _is_number(k_dof) else k_dof,
             foreach=foreach,
             fused=fused,
+            compiled=compiled,
         )
         validate_hyperparameters(defaults)
         self.track_replacements = track_replacements
@@ -747,6 +810,7 @@ class DAmsGrad(Optimizer):
             group["k_dof"],
             group["foreach"],
             group["fused"],
+            group["compiled"],
             len(group),  # a key added: one of Adam's own
         )
         if self._validated.get(index) == key:
@@ -769,9 +833,13 @@ class DAmsGrad(Optimizer):
             _check_k_dof_fits(group["k_dof"], params)
         except ValueError as error:
             raise ValueError(f"param group {index}: {error}") from None
-        if self._path(group, params) == "fused":
+        path = self._path(group, params)
+        if path == "fused":
             for p in params:
                 self._check_fused(p, group["k_dof"])
+        if group["compiled"] and path != "single_tensor" and not math.isinf(group["k_dof"]):
+            for dtype in {p.dtype for p in params if p.device.type == "cpu" and p.numel() > _CHUNK}:
+                _check_compiles(dtype, group["eps"])
 
     @staticmethod
     def _check_fused(p: Tensor, k_dof: float) -> None:
@@ -814,6 +882,7 @@ class DAmsGrad(Optimizer):
         for group in self.param_groups:
             group.setdefault("foreach", None)
             group.setdefault("fused", None)
+            group.setdefault("compiled", False)
 
     @staticmethod
     def _path(group: dict[str, Any], params: list[Tensor]) -> str:
@@ -843,7 +912,7 @@ class DAmsGrad(Optimizer):
     def _cache_key(group: dict[str, Any], params: list[Tensor]) -> tuple[Any, ...]:
         # k_dof too: the buckets are built (and the fused path checked) for a finite or an infinite one,
         # and whether k_dof * numel fits the dtype is checked where they are built
-        return (group["foreach"], group["fused"], group["k_dof"], *(id(p) for p in params))
+        return (group["foreach"], group["fused"], group["compiled"], group["k_dof"], *(id(p) for p in params))
 
     def _cached_buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[_Bucket] | None:
         """The group's buckets of the previous step, if they still serve these parameters and state."""
@@ -928,6 +997,7 @@ class DAmsGrad(Optimizer):
             numels=[p.numel() for p in params],
             host_steps=torch.stack([s["step"] for s in states]).tolist() if fused else [],
             contiguous=all(p.is_contiguous() for p in params),
+            compiled=bool(group["compiled"]),
         )
 
     def state_dict(self) -> dict[str, Any]:
@@ -946,11 +1016,11 @@ class DAmsGrad(Optimizer):
         From an Adam state dict (with or without ``amsgrad``) the moments carry over, a missing
         ``max_exp_avg_sq`` starts from ``exp_avg_sq``, ``beta3`` / ``k_dof`` keep the values
         this optimizer was built with, and the count of steps taken (see :meth:`state_dict`) is the
-        largest saved ``step``. The implementation path stays this optimizer's own.
+        largest saved ``step``. The implementation path (``foreach``, ``fused``, ``compiled``) stays this optimizer's own.
 
         :param state_dict: the state dict
         """
-        own = [{key: group[key] for key in ("beta3", "k_dof", "foreach", "fused")} for group in self.param_groups]
+        own = [{key: group[key] for key in ("beta3", "k_dof", *_PATH_KEYS)} for group in self.param_groups]
         loaded: dict[str, Any] = {}
 
         def check(optimizer: Optimizer, state_dict: dict[str, Any]) -> None:
@@ -988,7 +1058,7 @@ class DAmsGrad(Optimizer):
         have none and its own path always, no Adam-only keys, ``v_max`` and ``t_weight`` for every state."""
         for group, saved, kept in zip(self.param_groups, saved_groups, own):
             for key, value in kept.items():
-                if key not in saved or key in ("foreach", "fused"):
+                if key not in saved or key in _PATH_KEYS:
                     group[key] = value
             for adam_only in _ADAM_ONLY_KEYS:
                 group.pop(adam_only, None)

@@ -25,14 +25,19 @@ def _seed() -> None:
     torch.manual_seed(0)
 
 
-@pytest.fixture(params=["whole", "chunked"])
+@pytest.fixture(params=["whole", "chunked", "compiled"])
 def chunking(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """``chunked``: tensors above 2 elements take the scratch-buffer reduction of the t-momentum,
     those above 4 also its chunks and the fused path's per-tensor kernel calls (the code of large
-    CPU tensors)."""
-    if request.param == "chunked":
+    CPU tensors). ``compiled``: the same, with DAmsGrad's ``compiled`` on by default, so that the
+    tensors above 4 elements take the reduction inductor compiles instead of the chunks."""
+    if request.param != "whole":
         import sb3_damsgrad.optimizer
 
         monkeypatch.setattr(sb3_damsgrad.optimizer, "_CHUNK", 4)
         monkeypatch.setattr(sb3_damsgrad.optimizer, "_BATCHED", 2)
+    if request.param == "compiled":
+        from sb3_damsgrad import DAmsGrad
+
+        monkeypatch.setitem(DAmsGrad.__init__.__kwdefaults__, "compiled", True)
     return request.param

@@ -273,6 +273,8 @@ def test_parameters_without_grad_stay_and_closure_returns_loss(path: str) -> Non
         (dict(lr=torch.tensor(True)), "lr"),
         (dict(lr=torch.tensor(1)), "lr"),
         (dict(lr=torch.tensor([1e-3, 1e-3])), "lr"),
+        (dict(compiled="yes"), "compiled"),
+        (dict(compiled=None), "compiled"),
     ],
 )
 def test_bad_hyperparameters_raise_value_error_naming_them(kwargs: dict, name: str) -> None:
@@ -1244,3 +1246,81 @@ def test_group_rates_leave_out_the_counts_of_a_removed_group() -> None:
     # p's v_max (beta3 = 0.5) was replaced at each step, q's (beta3 = 1, AMSGrad) only at the first
     del optimizer.param_groups[1]
     assert optimizer.group_replacement_rates() == [1.0]
+
+
+COMPILED_SHAPES = [(300, 250), (70_000,), (5, 3)]  # two tensors above a chunk (65,536), one batched
+
+
+@pytest.mark.parametrize("path", ["foreach", "fused"])
+def test_the_compiled_reduction_of_large_cpu_tensors_follows_the_reference(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """At the real chunk size: the large tensors go through inductor's loop (and only they), and the
+    run follows the float64 reference as the other paths do."""
+    import sb3_damsgrad.optimizer as optimizer_module
+
+    compiled = optimizer_module._compiled_distance()
+    sizes: list[int] = []
+
+    def spy(*args: object) -> torch.Tensor:
+        sizes.append(args[0].numel())  # type: ignore[attr-defined]
+        return compiled(*args)
+
+    monkeypatch.setattr(optimizer_module, "_compiled_distance", lambda: spy)
+    init = [np.random.default_rng(i).normal(size=s) for i, s in enumerate(COMPILED_SHAPES)]
+    params = [torch.tensor(x, dtype=torch.float64) for x in init]
+    optimizer = DAmsGrad(params, lr=1e-2, betas=(0.8, 0.99), beta3=0.999, eps=1e-6, k_dof=1.0, compiled=True, **PATHS[path])
+    reference = ReferenceDAmsGrad(init, 1e-2, (0.8, 0.99), 0.999, 1e-6, 0.0, 1.0)
+    for grads in gradient_stream(COMPILED_SHAPES, 12, seed=2):
+        set_grads(params, grads)
+        optimizer.step()
+        reference.step(grads)
+    assert sizes == [2] + [75_000, 70_000] * 12  # first the check that it compiles, once for the dtype
+    for p, expected, m in zip(params, reference.params, reference.m):
+        np.testing.assert_allclose(p.numpy(), expected, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(optimizer.state[p]["exp_avg"].numpy(), m, rtol=1e-9, atol=1e-14)
+
+
+def test_the_compiled_reduction_of_float32_sums_in_float64() -> None:
+    """Inductor's float32 sum of millions of elements is off by about 1e-5 relative; in float64 the
+    distance of float32 tensors is as exact as their float64 arithmetic allows."""
+    import sb3_damsgrad.optimizer as optimizer_module
+
+    generator = torch.Generator().manual_seed(0)
+    g, m, v = (torch.rand(3_000_000, generator=generator) for _ in range(3))
+    distance = optimizer_module._compiled_distance()(g, m, v, 1e-8, torch.float32)
+    exact = ((g.double() - m.double()).square() / (v.double() + 1e-8)).sum().item()
+    assert distance.dtype == torch.float32
+    assert distance.item() == pytest.approx(exact, rel=1e-7)  # float32 rounds it by up to 6e-8
+
+
+def test_a_compiler_that_fails_is_reported_before_anything_changes(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sb3_damsgrad.optimizer as optimizer_module
+
+    def no_compiler(*args: object) -> torch.Tensor:
+        raise RuntimeError("InvalidCxxCompiler: No working C++ compiler found")
+
+    monkeypatch.setattr(optimizer_module, "_compiled_distance", lambda: no_compiler)
+    small, large = torch.ones(3), torch.ones(70_000)
+    optimizer = DAmsGrad([dict(params=[small]), dict(params=[large], k_dof=1.0, compiled=True)], lr=0.1)
+    small.grad, large.grad = torch.ones(3), torch.ones(70_000)
+    with pytest.raises(RuntimeError, match=r"compiled=True: .*C\+\+ compiler"):
+        optimizer.step()
+    assert not optimizer.state and torch.equal(small, torch.ones(3)) and torch.equal(large, torch.ones(70_000))
+    # where it would not be used (no large CPU tensor, k_dof = inf, the loop path) nothing is compiled
+    for kwargs in (dict(params=[small], k_dof=1.0), dict(params=[large]), dict(params=[large], k_dof=1.0, foreach=False)):
+        DAmsGrad(**kwargs, compiled=True).step()  # type: ignore[arg-type]
+
+
+def test_a_loaded_state_keeps_this_optimizers_compiled() -> None:
+    param = torch.ones(3)
+    saved = DAmsGrad([param], k_dof=1.0, compiled=True)
+    param.grad = torch.ones(3)
+    saved.step()
+    for compiled in (False, True):
+        loaded = DAmsGrad([param.clone()], k_dof=1.0, compiled=compiled)
+        loaded.load_state_dict(saved.state_dict())
+        assert loaded.param_groups[0]["compiled"] is compiled
+    older = saved.state_dict()
+    del older["param_groups"][0]["compiled"]  # a state dict saved before compiled existed
+    loaded = DAmsGrad([param.clone()], k_dof=1.0)
+    loaded.load_state_dict(older)
+    assert loaded.param_groups[0]["compiled"] is False
