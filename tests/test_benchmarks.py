@@ -29,7 +29,7 @@ def test_step_time_reports_table_and_targets(tmp_path: Path) -> None:
     args = ("--sizes", "sb3-64x64", "--rounds", "2", "--steps", "2", "--warmup", "1", "--output", str(output))
     printed = run_script("step_time.py", *args, cwd=tmp_path)
     report = output.read_text()
-    assert "torch AMSGrad fused" in report and "DAmsGrad default" in report
+    assert "torch AMSGrad fused" in report and "DAmsGrad default" in report and "td-AmsGrad default, compiled=True" in report
     # the SB3-size target is checked, the 10M ones are reported as not run
     assert "DAmsGrad default <= 1.00x torch AMSGrad foreach at sb3-64x64" in printed
     assert "SKIP" in printed
