@@ -21,7 +21,6 @@ and picks the path.
 
 from __future__ import annotations
 
-import functools
 import math
 import numbers
 from collections.abc import Callable, Iterator, Sequence
@@ -377,12 +376,17 @@ def _squared_distance(g: Tensor, m: Tensor, v: Tensor, eps: float, acc_dtype: to
     return (diff.square() / (v.to(acc_dtype) + eps)).sum(dtype=torch.float64).to(acc_dtype)
 
 
-@functools.cache
+_COMPILED_DISTANCE: list[Callable[..., Tensor]] = []  # built on first use: torch.compile imports dynamo (seconds)
+
+
 def _compiled_distance() -> Callable[..., Tensor]:
     """:func:`_squared_distance` as one loop that inductor generates (one read of ``g``, ``m`` and
     ``v``, where torch's ops take four passes per chunk); one graph per dtype serves every size (dynamic
-    shapes). Not ``fullgraph``: past dynamo's recompile limit it runs eagerly, not fails mid-step."""
-    return torch.compile(_squared_distance, dynamic=True)
+    shapes). Not ``fullgraph``: past dynamo's recompile limit it runs eagerly, not fails mid-step.
+    Not ``functools.cache``: dynamo, tracing a compiled ``optimizer.step``, warns of its wrapper."""
+    if not _COMPILED_DISTANCE:
+        _COMPILED_DISTANCE.append(torch.compile(_squared_distance, dynamic=True))
+    return _COMPILED_DISTANCE[0]
 
 
 def _check_compiles(dtype: torch.dtype, eps: float) -> None:
