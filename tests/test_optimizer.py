@@ -1324,3 +1324,22 @@ def test_a_loaded_state_keeps_this_optimizers_compiled() -> None:
     loaded = DAmsGrad([param.clone()], k_dof=1.0)
     loaded.load_state_dict(older)
     assert loaded.param_groups[0]["compiled"] is False
+
+
+@pytest.mark.parametrize("path", ["foreach", "fused"])
+def test_a_compiled_step_with_the_compiled_reduction_matches_the_eager_one(path: str) -> None:
+    """``torch.compile(optimizer.step)`` over ``compiled=True``: dynamo meets the reduction's own
+    compiled function inside the step, and the results stay those of the eager step, to the bit."""
+    shapes = [(300, 250), (7,)]
+    runs = []
+    for wrap in (False, True):
+        torch.manual_seed(0)
+        params = [torch.randn(shape, requires_grad=True) for shape in shapes]
+        optimizer = DAmsGrad(params, lr=0.01, beta3=0.99, k_dof=1.0, compiled=True, **PATHS[path])
+        step = torch.compile(optimizer.step, backend="eager") if wrap else optimizer.step
+        for _ in range(3):
+            for p in params:
+                p.grad = torch.randn_like(p)
+            step()
+        runs.append([p.detach().clone() for p in params])
+    torch.testing.assert_close(runs[1], runs[0], rtol=0, atol=0)
