@@ -689,7 +689,9 @@ class DAmsGrad(Optimizer):
     :param lr: learning rate
     :param betas: decay rates ``(beta1, beta2)`` of the first and second momentum, each in [0, 1)
     :param beta3: decay rate of the maximum second momentum, in [0, 1]
-    :param eps: term added to the denominator
+    :param eps: term added to the denominator, and to ``v`` in t-Adam's distance; with ``eps = 0`` an
+        element whose ``v`` is 0 gives 0 / 0 (NaN), as in torch's Adam, and with a finite ``k_dof`` that
+        NaN reaches its whole tensor's weight
     :param weight_decay: L2 penalty added to the gradient (as ``torch.optim.Adam``'s ``weight_decay``)
     :param k_dof: degrees of freedom per element of t-Adam's Student-t momentum; ``math.inf`` gives
         the usual exponential moving average
