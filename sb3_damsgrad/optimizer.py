@@ -307,14 +307,21 @@ def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dty
     sums = torch.empty(len(grads), dtype=acc_dtype, device=device)
     if small:
         sums.index_copy_(0, cast(Tensor, bucket.small_index), segment_sums)
-    if bucket.compiled and device.type == "cpu":
+    # with dynamo off (TORCH_COMPILE_DISABLE=1) the compiled function would run eagerly, on whole-tensor temporaries
+    if bucket.compiled and device.type == "cpu" and not torch._dynamo.config.disable:
         # tensors of a chunk or less take as few ops through the buffers as through the compiled loop
         reduce = _compiled_distance()
         for i in chunked:
             if bucket.numels[i] > _CHUNK:
-                # contiguous: a strided input would compile another graph (eps, a float, compiles none)
-                vectors = [tensors[i].reshape(-1).contiguous() for tensors in (grads, bucket.exp_avgs, bucket.exp_avg_sqs)]
-                sums[i] = reduce(*vectors, eps, acc_dtype)
+                # detached and contiguous: a strided input, or a gradient that requires grad (create_graph=True),
+                # would compile another graph (eps, a float, compiles none)
+                vectors = [
+                    tensors[i].detach().reshape(-1).contiguous() for tensors in (grads, bucket.exp_avgs, bucket.exp_avg_sqs)
+                ]
+                try:
+                    sums[i] = reduce(*vectors, eps, acc_dtype)
+                except Exception as error:  # inductor's failures share no type (the check at the first step has passed)
+                    raise _compile_error(error) from error
         chunked = [i for i in chunked if bucket.numels[i] <= _CHUNK]
         if not chunked:
             return sums
@@ -397,10 +404,17 @@ def _check_compiles(dtype: torch.dtype, eps: float) -> None:
     try:
         _compiled_distance()(*probes, eps, _accumulation_dtype(dtype))
     except Exception as error:  # inductor's failures (no compiler, a broken toolchain) share no type
-        raise RuntimeError(
-            f"compiled=True: torch.compile could not build t-Adam's reduction on this machine "
-            f"({type(error).__name__}: {error}); inductor needs a working C++ compiler (or use compiled=False)"
-        ) from error
+        raise _compile_error(error) from error
+
+
+def _compile_error(error: Exception) -> RuntimeError:
+    """The error of a failed compile of the reduction, with the first line of inductor's (the rest is
+    dynamo's advice on logging)."""
+    cause = str(error).strip().splitlines()[0] if str(error).strip() else ""
+    return RuntimeError(
+        f"compiled=True: torch.compile could not build t-Adam's reduction on this machine "
+        f"({type(error).__name__}: {cause}); inductor needs a working C++ compiler (or use compiled=False)"
+    )
 
 
 #: the half-precision dtypes, whose foreach ops round a Python scalar and whose t-momentum accumulates in float32
@@ -534,13 +548,15 @@ def _multi_tensor_damsgrad(
     params = bucket.params
     # a compiled step hands a tensor lr over as it is (this function runs untraced)
     lr = lr.item() if isinstance(lr, Tensor) else lr
-    _increment_steps(bucket.state_steps)
     if weight_decay != 0:
         grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
+    if not math.isinf(k_dof):
+        # first: where the compiled reduction fails (a compiler gone after dynamo's reset), nothing has changed
+        one_minus_beta_w, _ = _t_momentum_weights(bucket, grads, beta1=beta1, eps=eps, k_dof=k_dof)
+    _increment_steps(bucket.state_steps)
     if math.isinf(k_dof):
         torch._foreach_lerp_(bucket.exp_avgs, grads, 1 - beta1)
     else:
-        one_minus_beta_w, _ = _t_momentum_weights(bucket, grads, beta1=beta1, eps=eps, k_dof=k_dof)
         torch._foreach_lerp_(bucket.exp_avgs, grads, one_minus_beta_w.to(params[0].dtype).unbind())
     torch._foreach_mul_(bucket.exp_avg_sqs, beta2)
     torch._foreach_addcmul_(bucket.exp_avg_sqs, grads, grads, 1 - beta2)
@@ -581,6 +597,10 @@ def _fused_damsgrad(
     # the kernel pairs elements in memory order, so a gradient laid out otherwise than its parameter is copied
     if not (bucket.contiguous and all(map(Tensor.is_contiguous, grads))):
         grads = [_like(p, g) for p, g in zip(params, grads)]
+    if not math.isinf(k_dof):
+        # first: where the compiled reduction fails (a compiler gone after dynamo's reset), nothing has changed
+        decayed_grads = grads if weight_decay == 0 else list(torch._foreach_add(grads, params, alpha=weight_decay))
+        one_minus_beta_w, _ = _t_momentum_weights(bucket, decayed_grads, beta1=beta1, eps=eps, k_dof=k_dof)
     # torch's fused AMSGrad kernel computes max(v_max, v): scaling v_max by beta3 first makes it d-AmsGrad.
     if beta3 != 1.0:
         torch._foreach_mul_(bucket.max_exp_avg_sqs, _scalar(beta3, device))
@@ -591,8 +611,6 @@ def _fused_damsgrad(
     if math.isinf(k_dof):
         _fused_adam(bucket, grads, everything, lr=lr, beta1=beta1, **kernel)
     else:
-        decayed_grads = grads if weight_decay == 0 else list(torch._foreach_add(grads, params, alpha=weight_decay))
-        one_minus_beta_w, _ = _t_momentum_weights(bucket, decayed_grads, beta1=beta1, eps=eps, k_dof=k_dof)
         alone: list[int] = []
         if device.type == "cpu" and max(bucket.numels) > _CHUNK:
             # A large CPU tensor steps on its own with beta_w as the kernel's beta1, which saves a pass
@@ -814,9 +832,8 @@ class DAmsGrad(Optimizer):
             group["eps"],
             group["weight_decay"],
             group["k_dof"],
-            group["foreach"],
-            group["fused"],
-            group["compiled"],
+            # with their types: 1 == True, and a flag edited from True to 1 would skip the check
+            *((group[flag], type(group[flag])) for flag in _PATH_KEYS),
             len(group),  # a key added: one of Adam's own
         )
         if self._validated.get(index) == key:
@@ -839,12 +856,17 @@ class DAmsGrad(Optimizer):
             _check_k_dof_fits(group["k_dof"], params)
         except ValueError as error:
             raise ValueError(f"param group {index}: {error}") from None
-        path = self._path(group, params)
-        if path == "fused":
+        if self._path(group, params) == "fused":
             for p in params:
                 self._check_fused(p, group["k_dof"])
-        if group["compiled"] and path != "single_tensor" and not math.isinf(group["k_dof"]):
-            for dtype in {p.dtype for p in params if p.device.type == "cpu" and p.numel() > _CHUNK}:
+        if group["compiled"] and not math.isinf(group["k_dof"]):
+            # each bucket (device and dtype) takes its own path, as _buckets builds them
+            dtypes = set()
+            for kind in self._by_kind(params).values():
+                kind_params = [params[i] for i in kind]
+                if self._path(group, kind_params) != "single_tensor":
+                    dtypes |= {p.dtype for p in kind_params if p.device.type == "cpu" and p.numel() > _CHUNK}
+            for dtype in dtypes:
                 _check_compiles(dtype, group["eps"])
 
     @staticmethod
@@ -934,12 +956,18 @@ class DAmsGrad(Optimizer):
         if cached is not None:
             self._flush_counted(cached[1])
         key = self._cache_key(group, params)
-        by_kind: dict[tuple[torch.device, torch.dtype], list[int]] = {}
-        for i, p in enumerate(params):
-            by_kind.setdefault((p.device, p.dtype), []).append(i)
+        by_kind = self._by_kind(params)
         buckets = [self._new_bucket(group, [params[i] for i in indices], indices) for indices in by_kind.values()]
         self._cache[index] = (key, buckets)
         return buckets
+
+    @staticmethod
+    def _by_kind(params: list[Tensor]) -> dict[tuple[torch.device, torch.dtype], list[int]]:
+        """The positions of ``params``, by device and dtype: the buckets of a step."""
+        by_kind: dict[tuple[torch.device, torch.dtype], list[int]] = {}
+        for i, p in enumerate(params):
+            by_kind.setdefault((p.device, p.dtype), []).append(i)
+        return by_kind
 
     def _holds_state_of(self, bucket: _Bucket) -> bool:
         """Whether the bucket still holds the optimizer's state tensors (a user may clear or replace them)."""
@@ -1176,7 +1204,6 @@ class DAmsGrad(Optimizer):
             stepped.append((index, group, params, grads, buckets))
 
         track = self.track_replacements and self._steps_taken % self.track_every == 0
-        self._steps_taken += 1
         for index, group, params, grads, buckets in stepped:
             if buckets is None:
                 buckets = self._buckets(index, group, params)
@@ -1197,6 +1224,8 @@ class DAmsGrad(Optimizer):
                     bucket.counted_steps += 1
                 bucket_grads = grads if len(buckets) == 1 else [grads[i] for i in bucket.indices]
                 IMPLEMENTATIONS[bucket.path](bucket, bucket_grads, **hyperparameters)
+        # last: a step that raised before it changed anything (a compile that failed) is not counted
+        self._steps_taken += 1
         return loss
 
     def _refuse_graph_capture(self) -> None:

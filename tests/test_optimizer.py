@@ -1343,3 +1343,74 @@ def test_a_compiled_step_with_the_compiled_reduction_matches_the_eager_one(path:
             step()
         runs.append([p.detach().clone() for p in params])
     torch.testing.assert_close(runs[1], runs[0], rtol=0, atol=0)
+
+
+def _failing_compiler(*args: object) -> torch.Tensor:
+    raise RuntimeError("InvalidCxxCompiler: No working C++ compiler found\n\nSet TORCHDYNAMO_VERBOSE=1 for more")
+
+
+@pytest.mark.parametrize("path", ["foreach", "fused"])
+def test_a_compile_that_fails_after_the_first_step_changes_nothing(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """After ``torch._dynamo.reset()`` the reduction compiles again, inside a step whose buckets are
+    cached (and so not checked again): it runs before anything in the step changes."""
+    import sb3_damsgrad.optimizer as optimizer_module
+
+    params = [torch.randn(300, 250), torch.randn(10)]
+    optimizer = DAmsGrad(params, k_dof=1.0, beta3=0.99, compiled=True, **PATHS[path])
+    for p in params:
+        p.grad = torch.randn_like(p)
+    optimizer.step()
+    before = copy.deepcopy((params, optimizer.state_dict()))
+    monkeypatch.setattr(optimizer_module, "_compiled_distance", lambda: _failing_compiler)
+    cause = r"\(RuntimeError: InvalidCxxCompiler: No working C\+\+ compiler found\);"  # its first line only
+    with pytest.raises(RuntimeError, match=rf"^compiled=True: .*{cause}"):
+        optimizer.step()
+    after = (params, optimizer.state_dict())
+    assert all(torch.equal(a, b) for a, b in zip(before[0], after[0]))
+    assert after[1]["steps_taken"] == before[1]["steps_taken"] == 1
+    for key, state in before[1]["state"].items():
+        for name, value in state.items():
+            assert torch.equal(value, after[1]["state"][key][name]), name
+
+
+def test_the_compile_check_follows_each_buckets_own_path(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A tensor subclass makes the group's path the loop, but the plain large tensor's bucket still
+    steps fused, with the compiled reduction: it is checked before anything changes."""
+    import sb3_damsgrad.optimizer as optimizer_module
+
+    class Subclass(torch.Tensor):
+        pass
+
+    monkeypatch.setattr(optimizer_module, "_compiled_distance", lambda: _failing_compiler)
+    small = torch.zeros(10, dtype=torch.float64).as_subclass(Subclass)
+    large = torch.ones(300, 250)
+    optimizer = DAmsGrad([small, large], k_dof=1.0, compiled=True)
+    small.grad = torch.ones(10, dtype=torch.float64).as_subclass(Subclass)
+    large.grad = torch.ones(300, 250)
+    with pytest.raises(RuntimeError, match="compiled=True"):
+        optimizer.step()
+    assert not optimizer.state and optimizer._steps_taken == 0
+    assert torch.equal(small, torch.zeros(10, dtype=torch.float64)) and torch.equal(large, torch.ones(300, 250))
+
+
+def test_with_dynamo_disabled_the_compiled_reduction_takes_the_chunks(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``TORCH_COMPILE_DISABLE=1`` would run the compiled function eagerly, on whole-tensor
+    temporaries, slower than the chunks: the chunks then serve, with the same results as compiled=False."""
+    import sb3_damsgrad.optimizer as optimizer_module
+
+    runs = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        params = [torch.randn(300, 250), torch.randn(10)]
+        optimizer = DAmsGrad(params, k_dof=1.0, compiled=compiled)
+        for p in params:
+            p.grad = torch.randn_like(p)
+        optimizer.step()  # compiles (checked) with dynamo on
+        with monkeypatch.context() as patch, torch._dynamo.config.patch(disable=True):
+            patch.setattr(optimizer_module, "_compiled_distance", lambda: _failing_compiler)
+            for _ in range(2):
+                for p in params:
+                    p.grad = torch.randn_like(p)
+                optimizer.step()
+        runs.append(params)
+    torch.testing.assert_close(runs[1], runs[0], rtol=1e-6, atol=0)
