@@ -321,7 +321,7 @@ def _squared_distances(bucket: _Bucket, grads: list[Tensor], eps: float, acc_dty
                 try:
                     sums[i] = reduce(*vectors, eps, acc_dtype)
                 except Exception as error:  # inductor's failures share no type (the check at the first step has passed)
-                    raise _compile_error(error) from error
+                    raise _compile_error(error, at_first_step=False) from error
         chunked = [i for i in chunked if bucket.numels[i] <= _CHUNK]
         if not chunked:
             return sums
@@ -376,10 +376,10 @@ def _reduce_through_scratch(bucket: _Bucket, grads: list[Tensor], chunked: list[
         sums[i] = parts[0] if len(parts) == 1 else torch.stack(parts).sum()
 
 
-def _squared_distance(g: Tensor, m: Tensor, v: Tensor, eps: float, acc_dtype: torch.dtype) -> Tensor:
+def _tensor_squared_distance(g: Tensor, m: Tensor, v: Tensor, eps: float, acc_dtype: torch.dtype) -> Tensor:
     """``sum((g - m)^2 / (v + eps))`` of one tensor, computed in ``acc_dtype`` and summed in float64."""
     diff = g.to(acc_dtype) - m.to(acc_dtype)
-    # a float64 sum: inductor's float32 sum of millions of elements is off by about 1e-5 relative
+    # a float64 sum: inductor's float32 sum of millions of elements is off by about 1e-6 relative
     return (diff.square() / (v.to(acc_dtype) + eps)).sum(dtype=torch.float64).to(acc_dtype)
 
 
@@ -387,12 +387,13 @@ _COMPILED_DISTANCE: list[Callable[..., Tensor]] = []  # built on first use: torc
 
 
 def _compiled_distance() -> Callable[..., Tensor]:
-    """:func:`_squared_distance` as one loop that inductor generates (one read of ``g``, ``m`` and
-    ``v``, where torch's ops take four passes per chunk); one graph per dtype serves every size (dynamic
-    shapes). Not ``fullgraph``: past dynamo's recompile limit it runs eagerly, not fails mid-step.
-    Not ``functools.cache``: dynamo, tracing a compiled ``optimizer.step``, warns of its wrapper."""
+    """:func:`_tensor_squared_distance` as one loop that inductor generates (one read of ``g``, ``m``
+    and ``v``, where torch's ops take four passes per chunk); one graph per dtype (and per
+    ``torch.set_num_threads`` setting, which dynamo guards on) serves every size (dynamic shapes).
+    Not ``fullgraph``: past dynamo's recompile limit it runs eagerly, not fails mid-step. Not
+    ``functools.cache``: dynamo, tracing a compiled ``optimizer.step``, warns of its wrapper."""
     if not _COMPILED_DISTANCE:
-        _COMPILED_DISTANCE.append(torch.compile(_squared_distance, dynamic=True))
+        _COMPILED_DISTANCE.append(torch.compile(_tensor_squared_distance, dynamic=True))
     return _COMPILED_DISTANCE[0]
 
 
@@ -407,12 +408,18 @@ def _check_compiles(dtype: torch.dtype, eps: float) -> None:
         raise _compile_error(error) from error
 
 
-def _compile_error(error: Exception) -> RuntimeError:
+def _compile_error(error: Exception, at_first_step: bool = True) -> RuntimeError:
     """The error of a failed compile of the reduction, with the first line of inductor's (the rest is
-    dynamo's advice on logging)."""
+    dynamo's advice on logging).
+
+    :param error: what the compiled function raised
+    :param at_first_step: whether it raised in the check at the first step (a compile only), or later,
+        in a step, where a recompile or the run itself may have failed
+    """
     cause = str(error).strip().splitlines()[0] if str(error).strip() else ""
+    what = "build" if at_first_step else "build or run"
     return RuntimeError(
-        f"compiled=True: torch.compile could not build t-Adam's reduction on this machine "
+        f"compiled=True: torch.compile could not {what} t-Adam's reduction on this machine "
         f"({type(error).__name__}: {cause}); inductor needs a working C++ compiler (or use compiled=False)"
     )
 
@@ -550,14 +557,14 @@ def _multi_tensor_damsgrad(
     lr = lr.item() if isinstance(lr, Tensor) else lr
     if weight_decay != 0:
         grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
-    if not math.isinf(k_dof):
-        # first: where the compiled reduction fails (a compiler gone after dynamo's reset), nothing has changed
-        one_minus_beta_w, _ = _t_momentum_weights(bucket, grads, beta1=beta1, eps=eps, k_dof=k_dof)
-    _increment_steps(bucket.state_steps)
     if math.isinf(k_dof):
         torch._foreach_lerp_(bucket.exp_avgs, grads, 1 - beta1)
     else:
+        # before the step counts: where the compiled reduction fails (a compiler gone after dynamo's
+        # reset), nothing has changed
+        one_minus_beta_w, _ = _t_momentum_weights(bucket, grads, beta1=beta1, eps=eps, k_dof=k_dof)
         torch._foreach_lerp_(bucket.exp_avgs, grads, one_minus_beta_w.to(params[0].dtype).unbind())
+    _increment_steps(bucket.state_steps)
     torch._foreach_mul_(bucket.exp_avg_sqs, beta2)
     torch._foreach_addcmul_(bucket.exp_avg_sqs, grads, grads, 1 - beta2)
     del grads
@@ -597,9 +604,11 @@ def _fused_damsgrad(
     # the kernel pairs elements in memory order, so a gradient laid out otherwise than its parameter is copied
     if not (bucket.contiguous and all(map(Tensor.is_contiguous, grads))):
         grads = [_like(p, g) for p, g in zip(params, grads)]
+    decayed_grads = grads
     if not math.isinf(k_dof):
         # first: where the compiled reduction fails (a compiler gone after dynamo's reset), nothing has changed
-        decayed_grads = grads if weight_decay == 0 else list(torch._foreach_add(grads, params, alpha=weight_decay))
+        if weight_decay != 0:
+            decayed_grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
         one_minus_beta_w, _ = _t_momentum_weights(bucket, decayed_grads, beta1=beta1, eps=eps, k_dof=k_dof)
     # torch's fused AMSGrad kernel computes max(v_max, v): scaling v_max by beta3 first makes it d-AmsGrad.
     if beta3 != 1.0:
@@ -846,7 +855,8 @@ class DAmsGrad(Optimizer):
 
     def _check_new_buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> None:
         """What the group's buckets are built for: checked when they are built anew, for new parameters
-        (appended, swapped in, given a gradient) or a new ``k_dof``.
+        (appended, swapped in, given a gradient), a new ``k_dof`` or changed path flags (``foreach``,
+        ``fused``, ``compiled``).
 
         :param index: the group's index
         :param group: the param group
@@ -1221,9 +1231,10 @@ class DAmsGrad(Optimizer):
             for bucket in buckets:
                 if track:
                     self._attach_counters(bucket)
-                    bucket.counted_steps += 1
                 bucket_grads = grads if len(buckets) == 1 else [grads[i] for i in bucket.indices]
                 IMPLEMENTATIONS[bucket.path](bucket, bucket_grads, **hyperparameters)
+                if track:  # after: a bucket whose step raised (a failed compile) counted nothing
+                    bucket.counted_steps += 1
         # last: a step that raised before it changed anything (a compile that failed) is not counted
         self._steps_taken += 1
         return loss

@@ -1321,15 +1321,53 @@ def test_a_loaded_state_keeps_this_optimizers_compiled() -> None:
         assert loaded.param_groups[0]["compiled"] is compiled
     older = saved.state_dict()
     del older["param_groups"][0]["compiled"]  # a state dict saved before compiled existed
-    loaded = DAmsGrad([param.clone()], k_dof=1.0)
-    loaded.load_state_dict(older)
-    assert loaded.param_groups[0]["compiled"] is False
+    for compiled in (False, True):
+        loaded = DAmsGrad([param.clone()], k_dof=1.0, compiled=compiled)
+        loaded.load_state_dict(older)
+        assert loaded.param_groups[0]["compiled"] is compiled
+
+
+def test_compiled_edited_from_true_to_a_number_is_checked_again() -> None:
+    param = torch.ones(3)
+    optimizer = DAmsGrad([param], k_dof=1.0, compiled=True)
+    param.grad = torch.ones(3)
+    optimizer.step()
+    optimizer.param_groups[0]["compiled"] = 1  # equal to True, so an untyped check key would skip it
+    with pytest.raises(ValueError, match="compiled=1"):
+        optimizer.step()
+
+
+def test_gradients_that_require_grad_compile_no_second_graph(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Gradients taken with ``create_graph=True`` require grad; dynamo would guard on that."""
+    from torch._dynamo.utils import counters
+
+    torch._dynamo.reset()
+    counters.clear()
+    params = [torch.randn(300, 250, requires_grad=True)]
+    optimizer = DAmsGrad(params, k_dof=1.0, compiled=True)
+    for create_graph in (False, True, True):
+        # (autograd.grad: backward(create_graph=True) would warn of the cycle from a parameter to its grad)
+        (params[0].grad,) = torch.autograd.grad((params[0] ** 3).sum(), params, create_graph=create_graph)
+        assert params[0].grad.requires_grad is create_graph
+        optimizer.step()
+    assert counters["stats"]["unique_graphs"] == 1
 
 
 @pytest.mark.parametrize("path", ["foreach", "fused"])
-def test_a_compiled_step_with_the_compiled_reduction_matches_the_eager_one(path: str) -> None:
-    """``torch.compile(optimizer.step)`` over ``compiled=True``: dynamo meets the reduction's own
-    compiled function inside the step, and the results stay those of the eager step, to the bit."""
+def test_a_compiled_step_with_the_compiled_reduction_matches_the_eager_one(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``torch.compile(optimizer.step)`` over ``compiled=True``: the foreach path runs untraced and calls
+    the reduction's own compiled function; the fused path is traced, and dynamo inlines the reduction
+    into the step's graph. Either way the results stay those of the eager step, to the bit."""
+    import sb3_damsgrad.optimizer as optimizer_module
+
+    compiled = optimizer_module._compiled_distance()
+    calls: list[int] = []
+
+    def spy(*args: object) -> torch.Tensor:
+        calls.append(args[0].numel())  # type: ignore[attr-defined]
+        return compiled(*args)
+
+    monkeypatch.setattr(optimizer_module, "_compiled_distance", lambda: spy)
     shapes = [(300, 250), (7,)]
     runs = []
     for wrap in (False, True):
@@ -1342,6 +1380,8 @@ def test_a_compiled_step_with_the_compiled_reduction_matches_the_eager_one(path:
                 p.grad = torch.randn_like(p)
             step()
         runs.append([p.detach().clone() for p in params])
+        if not wrap:
+            assert calls.count(75_000) == 3
     torch.testing.assert_close(runs[1], runs[0], rtol=0, atol=0)
 
 
