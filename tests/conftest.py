@@ -41,3 +41,21 @@ def chunking(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) ->
 
         monkeypatch.setitem(DAmsGrad.__init__.__kwdefaults__, "compiled", True)
     return request.param
+
+
+@pytest.fixture
+def compiled_calls(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The sizes the compiled t-momentum reduction is called with, in order (the function that
+    ``sb3_damsgrad.optimizer._compiled_distance`` returns, spied on); the check that it compiles
+    calls it with size 2."""
+    import sb3_damsgrad.optimizer as optimizer_module
+
+    compiled = optimizer_module._compiled_distance()
+    calls: list[int] = []
+
+    def spy(*args: torch.Tensor) -> torch.Tensor:
+        calls.append(args[0].numel())
+        return compiled(*args)
+
+    monkeypatch.setattr(optimizer_module, "_compiled_distance", lambda: spy)
+    return calls

@@ -1252,19 +1252,9 @@ COMPILED_SHAPES = [(300, 250), (70_000,), (5, 3)]  # two tensors above a chunk (
 
 
 @pytest.mark.parametrize("path", ["foreach", "fused"])
-def test_the_compiled_reduction_of_large_cpu_tensors_follows_the_reference(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_compiled_reduction_of_large_cpu_tensors_follows_the_reference(path: str, compiled_calls: list[int]) -> None:
     """At the real chunk size: the large tensors go through inductor's loop (and only they), and the
     run follows the float64 reference as the other paths do."""
-    import sb3_damsgrad.optimizer as optimizer_module
-
-    compiled = optimizer_module._compiled_distance()
-    sizes: list[int] = []
-
-    def spy(*args: object) -> torch.Tensor:
-        sizes.append(args[0].numel())  # type: ignore[attr-defined]
-        return compiled(*args)
-
-    monkeypatch.setattr(optimizer_module, "_compiled_distance", lambda: spy)
     init = [np.random.default_rng(i).normal(size=s) for i, s in enumerate(COMPILED_SHAPES)]
     params = [torch.tensor(x, dtype=torch.float64) for x in init]
     optimizer = DAmsGrad(params, lr=1e-2, betas=(0.8, 0.99), beta3=0.999, eps=1e-6, k_dof=1.0, compiled=True, **PATHS[path])
@@ -1273,7 +1263,7 @@ def test_the_compiled_reduction_of_large_cpu_tensors_follows_the_reference(path:
         set_grads(params, grads)
         optimizer.step()
         reference.step(grads)
-    assert sizes == [2] + [75_000, 70_000] * 12  # first the check that it compiles, once for the dtype
+    assert compiled_calls == [2] + [75_000, 70_000] * 12  # first the check that it compiles, once for the dtype
     for p, expected, m in zip(params, reference.params, reference.m):
         np.testing.assert_allclose(p.numpy(), expected, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(optimizer.state[p]["exp_avg"].numpy(), m, rtol=1e-9, atol=1e-14)
@@ -1354,20 +1344,10 @@ def test_gradients_that_require_grad_compile_no_second_graph(monkeypatch: pytest
 
 
 @pytest.mark.parametrize("path", ["foreach", "fused"])
-def test_a_compiled_step_with_the_compiled_reduction_matches_the_eager_one(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_compiled_step_with_the_compiled_reduction_matches_the_eager_one(path: str, compiled_calls: list[int]) -> None:
     """``torch.compile(optimizer.step)`` over ``compiled=True``: the foreach path runs untraced and calls
     the reduction's own compiled function; the fused path is traced, and dynamo inlines the reduction
     into the step's graph. Either way the results stay those of the eager step, to the bit."""
-    import sb3_damsgrad.optimizer as optimizer_module
-
-    compiled = optimizer_module._compiled_distance()
-    calls: list[int] = []
-
-    def spy(*args: object) -> torch.Tensor:
-        calls.append(args[0].numel())  # type: ignore[attr-defined]
-        return compiled(*args)
-
-    monkeypatch.setattr(optimizer_module, "_compiled_distance", lambda: spy)
     shapes = [(300, 250), (7,)]
     runs = []
     for wrap in (False, True):
@@ -1381,7 +1361,7 @@ def test_a_compiled_step_with_the_compiled_reduction_matches_the_eager_one(path:
             step()
         runs.append([p.detach().clone() for p in params])
         if not wrap:
-            assert calls.count(75_000) == 3
+            assert compiled_calls.count(75_000) == 3
     torch.testing.assert_close(runs[1], runs[0], rtol=0, atol=0)
 
 

@@ -591,29 +591,17 @@ def test_the_swap_callback_warns_when_an_agent_has_nothing_it_swaps_by_default()
         make_model("ppo", optimizer_class=TdAmsGrad).learn(64, callback=SwapOptimizerCallback())
 
 
-def test_an_agent_with_the_compiled_reduction_saves_loads_and_keeps_it(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_an_agent_with_the_compiled_reduction_saves_loads_and_keeps_it(tmp_path: Path, compiled_calls: list[int]) -> None:
     """``optimizer_kwargs=dict(compiled=True)`` reaches the policy's optimizers, whose 300x300 layer
     (90,000 elements, above a chunk) takes the compiled reduction, and comes back with a loaded agent."""
-    import sb3_damsgrad.optimizer as optimizer_module
-
-    compiled = optimizer_module._compiled_distance()
-    calls: list[int] = []
-
-    def spy(*args: Any) -> torch.Tensor:
-        calls.append(args[0].numel())
-        return compiled(*args)
-
-    monkeypatch.setattr(optimizer_module, "_compiled_distance", lambda: spy)
     policy_kwargs = dict(net_arch=[300, 300], optimizer_class=TdAmsGrad, optimizer_kwargs=dict(compiled=True))
     model = SAC("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", policy_kwargs=policy_kwargs, **OFF_POLICY)
     model.learn(48)
-    assert 90_000 in calls
+    assert 90_000 in compiled_calls
     model.save(tmp_path / "agent")
     loaded = SAC.load(tmp_path / "agent", env=model.get_env(), device="cpu")
     policy_optimizers = {name: opt for name, opt in agent_optimizers(loaded).items() if name != ENTROPY}
     assert policy_optimizers and all(g["compiled"] for opt in policy_optimizers.values() for g in opt.param_groups)
-    calls.clear()
+    compiled_calls.clear()
     loaded.learn(16, reset_num_timesteps=False)
-    assert 90_000 in calls
+    assert 90_000 in compiled_calls
