@@ -91,8 +91,7 @@ def validate_hyperparameters(group: dict[str, Any]) -> None:
     for flag in ("foreach", "fused"):
         if group.get(flag) not in (None, True, False):
             raise ValueError(f"Invalid {flag}={group[flag]!r}: it must be True, False or None")
-    if not isinstance(group.get("compiled", False), (bool, np.bool_)):
-        raise ValueError(f"Invalid compiled={group['compiled']!r}: it must be True or False")
+    validate_flag("compiled", group.get("compiled", False))
     if group.get("foreach") and group.get("fused"):
         raise ValueError("foreach=True and fused=True cannot be set together")
     # (over the group's keys: dynamo, tracing a compiled step, fails on `key in group`)

@@ -1282,13 +1282,14 @@ def test_the_compiled_reduction_of_float32_sums_in_float64() -> None:
     assert distance.item() == pytest.approx(exact, rel=1e-7)  # float32 rounds it by up to 6e-8
 
 
+def _failing_compiler(*args: object) -> torch.Tensor:
+    raise RuntimeError("InvalidCxxCompiler: No working C++ compiler found\n\nSet TORCHDYNAMO_VERBOSE=1 for more")
+
+
 def test_a_compiler_that_fails_is_reported_before_anything_changes(monkeypatch: pytest.MonkeyPatch) -> None:
     import sb3_damsgrad.optimizer as optimizer_module
 
-    def no_compiler(*args: object) -> torch.Tensor:
-        raise RuntimeError("InvalidCxxCompiler: No working C++ compiler found")
-
-    monkeypatch.setattr(optimizer_module, "_compiled_distance", lambda: no_compiler)
+    monkeypatch.setattr(optimizer_module, "_compiled_distance", lambda: _failing_compiler)
     small, large = torch.ones(3), torch.ones(70_000)
     optimizer = DAmsGrad([dict(params=[small]), dict(params=[large], k_dof=1.0, compiled=True)], lr=0.1)
     small.grad, large.grad = torch.ones(3), torch.ones(70_000)
@@ -1363,10 +1364,6 @@ def test_a_compiled_step_with_the_compiled_reduction_matches_the_eager_one(path:
         if not wrap:
             assert compiled_calls.count(75_000) == 3
     torch.testing.assert_close(runs[1], runs[0], rtol=0, atol=0)
-
-
-def _failing_compiler(*args: object) -> torch.Tensor:
-    raise RuntimeError("InvalidCxxCompiler: No working C++ compiler found\n\nSet TORCHDYNAMO_VERBOSE=1 for more")
 
 
 @pytest.mark.parametrize("path", ["foreach", "fused"])
