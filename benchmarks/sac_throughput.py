@@ -87,7 +87,7 @@ from machine import code_line, command_line, system_lines  # benchmarks/ is on s
 from verdict import verdict
 
 from sb3_damsgrad import DAmsGrad, SwapOptimizerCallback, TdAmsGrad, VmaxReplacementCallback, agent_optimizers
-from sb3_damsgrad import optimizer as damsgrad_module
+from sb3_damsgrad.optim import damsgrad as damsgrad_module
 
 ENV_ID = "InvertedPendulumBulletEnv-v0"
 BASELINE = "sb3-adam"

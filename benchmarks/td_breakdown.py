@@ -39,7 +39,7 @@ from step_time import (
     param_sets,
 )
 
-import sb3_damsgrad.optimizer as optimizer_module
+import sb3_damsgrad.optim.damsgrad as optimizer_module
 
 SHAPES = param_sets()[LARGE_SIZE]
 FLOOR = "default + one-pass reduction"

@@ -1,5 +1,5 @@
 # adam for PPO: rl_zoo3's tuned hyperparameters with only the optimizer changed.
-# Written by `python -m sb3_damsgrad.zoo` (sb3_damsgrad/zoo.py); do not edit by hand.
+# Written by `python -m sb3_damsgrad.zoo` (sb3_damsgrad/zoo/hyperparams.py); do not edit by hand.
 # InvertedPendulumBulletEnv-v0: rl_zoo3 has no entry; InvertedPendulumSwingupBulletEnv-v0's values are used.
 
 InvertedPendulumBulletEnv-v0:

@@ -14,7 +14,7 @@ import yaml
 from rl_zoo3 import hyperparams_opt
 
 from sb3_damsgrad import PRESETS, TdAmsGrad
-from sb3_damsgrad.zoo import (
+from sb3_damsgrad.zoo.hyperparams import (
     ALGOS,
     ENVS,
     TORCH_ADAM,
@@ -46,7 +46,7 @@ def zoo(*args: str, cwd: Path, module: bool = False) -> str:
 
 def test_committed_yamls_are_the_generated_ones() -> None:
     for path, text in expected_files(ROOT / "hyperparams").items():
-        assert path.read_text() == text, f"{path} is stale: run `python -m sb3_damsgrad.zoo`"
+        assert path.read_text() == text, f"{path} is stale: run `python -m sb3_damsgrad.zoo.hyperparams`"
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -114,7 +114,7 @@ def test_optimize_searches_beta3_and_k_dof(tmp_path: Path) -> None:
     out = zoo("--algo", "td3", "--env", "InvertedPendulumBulletEnv-v0", "-conf", str(ROOT / "hyperparams" / "td3.yml"),
               "-n", "200", "--hyperparams", "learning_starts:100", "-optimize", "--n-trials", "2", "--n-jobs", "1",
               "--sampler", "random", "--pruner", "none", "--n-evaluations", "1", "--eval-episodes", "1",
-              "--gym-packages", "sb3_damsgrad.tuning", "-f", "logs", "--seed", "0", cwd=tmp_path)  # fmt: skip
+              "--gym-packages", "sb3_damsgrad.zoo.tuning", "-f", "logs", "--seed", "0", cwd=tmp_path)  # fmt: skip
     assert "one_minus_beta3" in out and "k_dof" in out, out[-3000:]
 
 
@@ -123,7 +123,8 @@ def test_a_trials_params_convert_to_damsgrad(algo: str) -> None:
     """What ``rl_zoo3 train --trial-id`` trains: ``HYPERPARAMS_CONVERTER[algo](trial.params)`` (in load_trial)."""
     import optuna
 
-    from sb3_damsgrad import DAmsGrad, tuning
+    from sb3_damsgrad import DAmsGrad
+    from sb3_damsgrad.zoo import tuning
 
     tuning.install()  # a second time: nothing is wrapped twice
     trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
@@ -147,7 +148,8 @@ def test_a_trials_params_convert_to_damsgrad(algo: str) -> None:
 @pytest.mark.parametrize(("algo", "own_keys"), [("td3", {"net_arch"}), ("ppo", {"net_arch", "activation_fn"})])
 def test_a_wrapped_sampler_keeps_rl_zoo3s_policy_kwargs(algo: str, own_keys: set[str]) -> None:
     """The optimizer is added to the policy_kwargs rl_zoo3's own sampler returned, which keep every key."""
-    from sb3_damsgrad import DAmsGrad, tuning
+    from sb3_damsgrad import DAmsGrad
+    from sb3_damsgrad.zoo import tuning
 
     tuning.install()
     trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
@@ -163,7 +165,7 @@ def test_a_wrapped_sampler_keeps_rl_zoo3s_policy_kwargs(algo: str, own_keys: set
 
 
 def test_a_trial_with_half_of_damsgrads_params_is_refused() -> None:
-    from sb3_damsgrad import tuning
+    from sb3_damsgrad.zoo import tuning
 
     tuning.install()
     trial = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0)).ask()
@@ -182,7 +184,7 @@ def test_retraining_a_tuned_trial_keeps_damsgrad(tmp_path: Path) -> None:
 
     storage, conf = str(tmp_path / "study.log"), str(ROOT / "hyperparams" / "td3.yml")
     common = ["--algo", "td3", "--env", "InvertedPendulumBulletEnv-v0", "-conf", conf, "-n", "200",
-              "--hyperparams", "learning_starts:100", "--gym-packages", "sb3_damsgrad.tuning", "-f", "logs",
+              "--hyperparams", "learning_starts:100", "--gym-packages", "sb3_damsgrad.zoo.tuning", "-f", "logs",
               "--seed", "0", "--storage", storage, "--study-name", "s"]  # fmt: skip
     zoo(*common, "-optimize", "--n-trials", "2", "--n-jobs", "1", "--sampler", "random", "--pruner", "none",
         "--n-evaluations", "1", "--eval-episodes", "1", "--no-optim-plots", cwd=tmp_path)  # fmt: skip
@@ -200,7 +202,7 @@ def test_retraining_a_tuned_trial_keeps_damsgrad(tmp_path: Path) -> None:
 def test_tuning_module_puts_damsgrad_in_every_sampler() -> None:
     import optuna
 
-    import sb3_damsgrad.tuning  # noqa: F401  (installs the wrapped samplers)
+    import sb3_damsgrad.zoo.tuning  # noqa: F401  (installs the wrapped samplers)
 
     trial = optuna.trial.FixedTrial(
         {"one_minus_beta3": 1e-4, "k_dof": 2.0, "gamma": 0.99, "learning_rate": 1e-3, "batch_size": 64, "buffer_size": 10000,

@@ -11,10 +11,10 @@ import pandas as pd
 import pytest
 import torch
 
-from sb3_damsgrad import nonstationary
-from sb3_damsgrad.__main__ import main
-from sb3_damsgrad.nonstationary import Config, RandomFunction, check_seeds, make_network, stream_seeds
-from sb3_damsgrad.variants import Variant, expand_variants, parse_variant
+from sb3_damsgrad.experiments import nonstationary
+from sb3_damsgrad.experiments.cli import main
+from sb3_damsgrad.experiments.common.variants import Variant, expand_variants, parse_variant
+from sb3_damsgrad.experiments.nonstationary import Config, RandomFunction, check_seeds, make_network, stream_seeds
 
 STEPS_PER_PHASE = 400
 SCALES = (1.0, 10.0, 0.1, 1.0)
@@ -258,7 +258,7 @@ class _Stopped(Exception):
 def test_the_runs_betas_decide_an_adam_presets_own_beta3(module: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     import importlib
 
-    experiment = importlib.import_module(f"sb3_damsgrad.{module}")
+    experiment = importlib.import_module(f"sb3_damsgrad.experiments.{module}")
     seen: list[str] = []
 
     def run(output_dir: Path, variants: list, *args: object, **kwargs: object) -> None:

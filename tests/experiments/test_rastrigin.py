@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from sb3_damsgrad import PRESETS
-from sb3_damsgrad import rastrigin as rastrigin_module
-from sb3_damsgrad.__main__ import main
-from sb3_damsgrad.rastrigin import (
+from sb3_damsgrad.experiments import rastrigin as rastrigin_module
+from sb3_damsgrad.experiments.cli import main
+from sb3_damsgrad.experiments.rastrigin import (
     START,
     TunedVariant,
     display_name,

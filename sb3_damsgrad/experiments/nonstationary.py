@@ -34,11 +34,18 @@ from matplotlib.transforms import blended_transform_factory
 from torch import nn
 from tqdm.auto import tqdm
 
-from sb3_damsgrad.arguments import non_negative_int, positive_int
-from sb3_damsgrad.optimizer import validate_learning
-from sb3_damsgrad.presets import PRESETS
-from sb3_damsgrad.rastrigin import markdown_table
-from sb3_damsgrad.variants import Variant, add_variant_options, display_name, expand_variants, parse_variant, timescale
+from sb3_damsgrad.experiments.common.arguments import non_negative_int, positive_int
+from sb3_damsgrad.experiments.common.variants import (
+    Variant,
+    add_variant_options,
+    display_name,
+    expand_variants,
+    parse_variant,
+    timescale,
+)
+from sb3_damsgrad.experiments.rastrigin import markdown_table
+from sb3_damsgrad.optim.damsgrad import validate_learning
+from sb3_damsgrad.optim.presets import PRESETS
 
 __all__ = [
     "Config",

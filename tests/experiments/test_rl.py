@@ -13,9 +13,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from sb3_damsgrad.__main__ import main
-from sb3_damsgrad.rl import improvement_table
-from sb3_damsgrad.variants import Variant, expand_variants, parse_variant
+from sb3_damsgrad.experiments.cli import main
+from sb3_damsgrad.experiments.common.variants import Variant, expand_variants, parse_variant
+from sb3_damsgrad.experiments.rl import improvement_table
 
 TINY = ["--algos", "td3", "--envs", "InvertedPendulumBulletEnv-v0", "--seeds", "1", "--steps", "200",
         "--eval-freq", "100", "--eval-episodes", "1", "--hyperparams", "learning_starts:100", "--log-freq", "50",
@@ -111,7 +111,7 @@ def test_rl_refuses_to_resume_with_other_settings(
 
 
 def test_a_finished_run_with_a_spaced_override_is_resumed(tmp_path: Path) -> None:
-    from sb3_damsgrad.rl import Run, RunConfig, check_resumable, command, recorded_settings
+    from sb3_damsgrad.experiments.rl import Run, RunConfig, check_resumable, command, recorded_settings
 
     config = RunConfig(tmp_path, steps=200, eval_freq=100, overrides=("train_freq:(1, 'episode')", "gamma:0.9"))
     run = Run("td3", "InvertedPendulumBulletEnv-v0", parse_variant("td-amsgrad"), 0)
@@ -134,7 +134,7 @@ def test_rl_on_a_local_dask_cluster(tmp_path: Path) -> None:
 def test_bootstrap_cis_are_reproducible_and_leave_numpy_alone() -> None:
     import numpy as np
 
-    from sb3_damsgrad.rl import improvements, interval_estimates
+    from sb3_damsgrad.experiments.rl import improvements, interval_estimates
 
     rng = np.random.default_rng(0)
     scores = {name: rng.normal(loc, 10.0, size=(5, 1)) for name, loc in (("a", 100.0), ("b", 110.0), ("c", 90.0))}
@@ -215,7 +215,7 @@ def test_paired_differences_pair_runs_by_seed_not_by_position() -> None:
 
 
 def test_replacement_rates_average_every_seed_where_their_records_do_not_line_up() -> None:
-    from sb3_damsgrad.rl import mean_over_seeds
+    from sb3_damsgrad.experiments.rl import mean_over_seeds
 
     # off-policy agents dump at episode ends, which differ from seed to seed
     rows = [(0, 100, 0.5), (0, 213, 0.3), (0, 336, 0.1), (1, 116, 0.9), (1, 218, 0.7), (1, 317, 0.5)]
@@ -231,7 +231,7 @@ def test_replacement_rates_average_every_seed_where_their_records_do_not_line_up
 
 
 def test_a_failed_run_stops_the_grid_before_the_queued_runs_train(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    from sb3_damsgrad import rl
+    from sb3_damsgrad.experiments import rl
 
     started = []
     beside = threading.Event()  # set when run 1 has started: with two workers, run 0 fails only then
@@ -263,7 +263,7 @@ def test_a_failed_run_stops_the_grid_before_the_queued_runs_train(monkeypatch: p
 def test_report_statistics_on_hand_made_scores() -> None:
     """Final scores, means, IQMs, P(improvement) and the paired differences against values worked
     out by hand, on runs that miss different seeds, a tie, and rows in no particular order."""
-    from sb3_damsgrad.rl import final_scores, score_table
+    from sb3_damsgrad.experiments.rl import final_scores, score_table
 
     td = {0: 100.0, 1: 250.0, 2: 40.0, 3: 90.0, 4: 300.0}
     adam = {0: 100.0, 2: 60.0, 3: 80.0, 4: 200.0, 5: 20.0}  # lacks seed 1, has seed 5
@@ -284,7 +284,7 @@ def test_report_statistics_on_hand_made_scores() -> None:
     # each CI is its own aggregate's stratified bootstrap, as rliable gives it for these scores
     from rliable import metrics
 
-    from sb3_damsgrad.rl import interval_estimates
+    from sb3_damsgrad.experiments.rl import interval_estimates
 
     by_variant = {v: g["return"].to_numpy()[:, None] for v, g in finals.groupby("variant")}
     for name, aggregate in (("mean", metrics.aggregate_mean), ("iqm", metrics.aggregate_iqm)):
@@ -311,7 +311,7 @@ def test_rates_dumped_twice_at_one_step_keep_the_later_record(tmp_path: Path) ->
     last training is in it alone)."""
     from torch.utils.tensorboard import SummaryWriter
 
-    from sb3_damsgrad import rl
+    from sb3_damsgrad.experiments import rl
 
     run = rl.Run("sac", "InvertedPendulumBulletEnv-v0", parse_variant("td-amsgrad"), 0)
     config = rl.RunConfig(tmp_path, steps=320, eval_freq=64)
@@ -333,7 +333,7 @@ def test_rates_dumped_twice_at_one_step_keep_the_later_record(tmp_path: Path) ->
 
 def test_a_run_with_a_nan_return_is_left_out_by_name() -> None:
     """A NaN blanked its variant's statistics and dropped its evaluation from every variant's curve."""
-    from sb3_damsgrad import rl
+    from sb3_damsgrad.experiments import rl
 
     rows = [
         ("sac", "Env-v0", v, s, t, float(s + t / 1000))
@@ -365,7 +365,7 @@ def test_runs_skipped_after_a_failure_are_not_handed_on(monkeypatch: pytest.Monk
     (``run_all`` reads each result's keys, and would hide the run's own error behind a TypeError)."""
     import concurrent.futures
 
-    from sb3_damsgrad import rl
+    from sb3_damsgrad.experiments import rl
 
     def execute(run: rl.Run, config: rl.RunConfig, path: Path) -> dict[str, object]:
         if run.seed == 0:
@@ -387,7 +387,7 @@ def test_runs_skipped_after_a_failure_are_not_handed_on(monkeypatch: pytest.Monk
 def test_the_report_names_a_run_left_out_for_nan_returns(tmp_path: Path, with_nan: bool) -> None:
     import warnings
 
-    from sb3_damsgrad import rl
+    from sb3_damsgrad.experiments import rl
 
     variants = [parse_variant("td-amsgrad"), parse_variant("t-adam")]
     runs = rl.plan(["sac"], ["Env-v0"], variants, [0, 1, 2])
@@ -432,7 +432,7 @@ def test_report_only_rebuilds_a_grid_of_torch_adam_first(tmp_path: Path) -> None
     software and machine the runs recorded, not those of whoever writes it again."""
     import warnings
 
-    from sb3_damsgrad import rl
+    from sb3_damsgrad.experiments import rl
 
     config = rl.RunConfig(tmp_path, steps=2000, eval_freq=1000)
     for names in (["torch-adam"], ["torch-adam", "td-amsgrad"]):
@@ -478,7 +478,7 @@ def test_the_dask_backend_without_dask_is_refused_before_any_file(
 
 
 def test_returns_are_the_mean_over_evaluation_episodes(tmp_path: Path) -> None:
-    from sb3_damsgrad import rl
+    from sb3_damsgrad.experiments import rl
 
     config = rl.RunConfig(tmp_path, steps=2000, eval_freq=1000)
     run = rl.plan(["sac"], ["Env-v0"], [parse_variant("td-amsgrad")], [0])[0]
@@ -492,7 +492,7 @@ def test_returns_are_the_mean_over_evaluation_episodes(tmp_path: Path) -> None:
 
 
 def test_the_figures_curves_are_iqms_across_seeds() -> None:
-    from sb3_damsgrad import rl
+    from sb3_damsgrad.experiments import rl
 
     returns = {"td-amsgrad": [0.0, 0.0, 0.0, 100.0], "t-adam": [1.0, 2.0, 3.0, 4.0]}
     curves = pd.DataFrame(

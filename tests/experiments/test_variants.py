@@ -1,4 +1,5 @@
-"""Variant names, their beta3 and their report cells (:mod:`sb3_damsgrad.variants`), and the presets' positional arguments."""
+"""Variant names, their beta3 and their report cells (:mod:`sb3_damsgrad.experiments.common.variants`),
+and the presets' positional arguments."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import pytest
 import torch
 
 from sb3_damsgrad import PRESETS, DAmsGrad
-from sb3_damsgrad.variants import check_beta3, display_name, expand_variants, parse_variant, timescale
+from sb3_damsgrad.experiments.common.variants import check_beta3, display_name, expand_variants, parse_variant, timescale
 
 #: DAmsGrad's positional arguments after params, each with a value no default has
 POSITIONAL = {"lr": 0.02, "betas": (0.8, 0.95), "beta3": 0.97, "eps": 1e-6, "weight_decay": 0.01, "k_dof": 3.0}

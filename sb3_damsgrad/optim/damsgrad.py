@@ -42,6 +42,7 @@ from torch.optim.optimizer import (
 
 __all__ = [
     "IMPLEMENTATIONS",
+    "NO_PARAMS",
     "DAmsGrad",
     "ReplacementCount",
     "validate_flag",
@@ -49,6 +50,17 @@ __all__ = [
     "validate_learning",
     "validate_track_every",
 ]
+
+
+class _NoParams:
+    """The default of ``params``: none given, as in ``optimizer_class=TdAmsGrad()`` (SB3 gives them)."""
+
+    def __repr__(self) -> str:
+        return "<no params>"
+
+
+#: ``params`` when none is given: the constructor raises a ``TypeError`` that says what to pass instead
+NO_PARAMS: Any = _NoParams()
 
 #: the hyperparameters each param group carries, beside ``params``
 _GROUP_KEYS = ("lr", "betas", "beta3", "eps", "weight_decay", "k_dof")
@@ -744,7 +756,7 @@ class DAmsGrad(Optimizer):
 
     def __init__(
         self,
-        params: ParamsT,
+        params: ParamsT = NO_PARAMS,
         lr: float | Tensor = 1e-3,
         betas: tuple[float, float] = (0.9, 0.999),
         beta3: float = 0.99999,
@@ -758,6 +770,12 @@ class DAmsGrad(Optimizer):
         track_replacements: bool = False,
         track_every: int = 1,
     ) -> None:
+        if params is NO_PARAMS:
+            name = type(self).__name__
+            raise TypeError(
+                f"{name}() needs the parameters to optimize; to give SB3 this optimizer, pass the class itself: "
+                f"policy_kwargs=dict(optimizer_class={name}), not {name}()"
+            )
         defaults = dict(
             lr=lr,
             betas=tuple(betas) if isinstance(betas, (tuple, list)) else betas,
@@ -778,6 +796,13 @@ class DAmsGrad(Optimizer):
         self._counters: dict[Tensor, Tensor] = {}
         self._counted: dict[Tensor, int] = {}
         super().__init__(params, defaults)
+
+    def __call__(self, *args: Any, **kwargs: Any) -> None:
+        name = type(self).__name__
+        raise TypeError(
+            f"a {name} instance was called as if it were its class: give SB3 the class, "
+            f"policy_kwargs=dict(optimizer_class={name}, optimizer_kwargs=...), not an optimizer"
+        )
 
     # ------------------------------------------------------------------ setup and validation
     def add_param_group(self, param_group: dict[str, Any]) -> None:

@@ -13,7 +13,9 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import KVWriter
 
-from sb3_damsgrad.agents import (
+from sb3_damsgrad.optim.damsgrad import DAmsGrad, validate_flag, validate_track_every
+from sb3_damsgrad.optim.presets import TdAmsGrad, optimizer_defaults
+from sb3_damsgrad.sb3.swap import (
     ENTROPY_OPTIMIZER,
     agent_optimizers,
     check_swap_kwargs,
@@ -21,7 +23,6 @@ from sb3_damsgrad.agents import (
     resolve_optimizer,
     swap_optimizer,
 )
-from sb3_damsgrad.optimizer import DAmsGrad, validate_flag, validate_track_every
 
 __all__ = ["POLICY_OPTIMIZER", "SwapOptimizerCallback", "VmaxReplacementCallback", "validate_log_freq"]
 
@@ -29,7 +30,7 @@ __all__ = ["POLICY_OPTIMIZER", "SwapOptimizerCallback", "VmaxReplacementCallback
 POLICY_OPTIMIZER = "policy"
 #: why an agent built from a YAML that names a DAmsGrad may have none: the two ways rl_zoo3 drops it
 _NO_DAMSGRAD_CAUSES = (
-    "Under rl_zoo3 train -optimize, add --gym-packages sb3_damsgrad.tuning: rl_zoo3's samplers replace the "
+    "Under rl_zoo3 train -optimize, add --gym-packages sb3_damsgrad.zoo.tuning: rl_zoo3's samplers replace the "
     "YAML's policy_kwargs, and with them the optimizer; rl_zoo3 -i continues a loaded agent with the optimizer "
     "it was saved with"
 )
@@ -283,11 +284,13 @@ class SwapOptimizerCallback(BaseCallback):
 
     ``optimizer: policy`` (:data:`POLICY_OPTIMIZER`) takes the class of the policy's own
     optimizer and its ``beta3`` and ``k_dof``, so the whole agent uses one optimizer, also in a
-    ``rl_zoo3 train -optimize`` trial, which samples them (:mod:`sb3_damsgrad.tuning`). An optimizer
+    ``rl_zoo3 train -optimize`` trial, which samples them (:mod:`sb3_damsgrad.zoo.tuning`). An optimizer
     that already has the requested class is left alone, so a resumed run keeps its state.
 
     :param optimizer: preset name (``td-amsgrad``, ``t-amsgrad``, ...) or :class:`DAmsGrad` class of
-        the new optimizer, or ``"policy"``
+        the new optimizer, or ``"policy"``; ``None`` (the default) resumes an optimizer that ``Algo.load``
+        rebuilt as torch Adam over a saved DAmsGrad's state as it was trained (the policy's DAmsGrad class,
+        else :class:`DAmsGrad`, with the saved ``beta3`` and ``k_dof``), and swaps any other to td-AmsGrad
     :param only: attribute paths to swap (or one, as a string); default ``[ent_coef_optimizer]``
     :param optimizer_kwargs: hyperparameters of the new optimizer (with ``"policy"``: they win over
         the policy's)
@@ -296,7 +299,7 @@ class SwapOptimizerCallback(BaseCallback):
 
     def __init__(
         self,
-        optimizer: str | type[DAmsGrad] = "td-amsgrad",
+        optimizer: str | type[DAmsGrad] | None = None,
         only: str | list[str] | tuple[str, ...] = (ENTROPY_OPTIMIZER,),
         optimizer_kwargs: dict[str, Any] | None = None,
         verbose: int = 0,
@@ -304,7 +307,7 @@ class SwapOptimizerCallback(BaseCallback):
         super().__init__(verbose)
         self.optimizer = optimizer
         # a misspelt name fails here, not when training starts; the policy's optimizer is known only then
-        self.optimizer_class = None if optimizer == POLICY_OPTIMIZER else resolve_optimizer(optimizer)
+        self.optimizer_class = None if optimizer in (None, POLICY_OPTIMIZER) else resolve_optimizer(optimizer)
         if isinstance(only, str):
             only = (only,)
         if not isinstance(only, (list, tuple, set, frozenset)) or not all(isinstance(name, str) for name in only):
@@ -317,10 +320,10 @@ class SwapOptimizerCallback(BaseCallback):
         # bad hyperparameters fail here too, as the optimizer would refuse them; the policy's class, known
         # only when training starts, is a DAmsGrad, which may take more keywords than DAmsGrad's own
         if self.optimizer_class is not None:
-            self.optimizer_class([torch.zeros(1)], **self.optimizer_kwargs)
+            optimizer_defaults(self.optimizer_class, **self.optimizer_kwargs)
         else:
             own = inspect.signature(DAmsGrad).parameters
-            DAmsGrad([torch.zeros(1)], **{k: v for k, v in self.optimizer_kwargs.items() if k in own})
+            optimizer_defaults(DAmsGrad, **{k: v for k, v in self.optimizer_kwargs.items() if k in own})
         self.swapped: list[str] = []
 
     def _policy_optimizer(self, optimizers: dict[str, torch.optim.Optimizer]) -> tuple[type[DAmsGrad], dict[str, Any]]:
@@ -337,12 +340,28 @@ class SwapOptimizerCallback(BaseCallback):
         own = {key: value for key, value in policy.optimizer_kwargs.items() if key in DAMSGRAD_OWN}
         return cls, {**own, **self.optimizer_kwargs}
 
+    def _resumed(self, optimizers: dict[str, torch.optim.Optimizer]) -> tuple[type[DAmsGrad], dict[str, Any]] | None:
+        """With ``optimizer=None``: the class and hyperparameters a torch Adam that loaded a DAmsGrad's
+        state was trained with (the policy's DAmsGrad class, else :class:`DAmsGrad`, at the loaded
+        ``beta3`` and ``k_dof``), or ``None`` where no such Adam is to be swapped."""
+        for name in self.only:
+            old = optimizers.get(name)
+            if type(old) is torch.optim.Adam and all("beta3" in group for group in old.param_groups):
+                group = old.param_groups[0]
+                policy_class = self.model.policy.optimizer_class
+                cls = policy_class if isinstance(policy_class, type) and issubclass(policy_class, DAmsGrad) else DAmsGrad
+                return cls, {"beta3": group["beta3"], "k_dof": group["k_dof"], **self.optimizer_kwargs}
+        return None
+
     def _on_training_start(self) -> None:
         optimizers = agent_optimizers(self.model)
-        if self.optimizer_class is None:
+        resumed = self._resumed(optimizers) if self.optimizer is None else None
+        if resumed is not None:
+            cls, kwargs = resumed
+        elif self.optimizer == POLICY_OPTIMIZER:
             cls, kwargs = self._policy_optimizer(optimizers)
         else:
-            cls, kwargs = self.optimizer_class, self.optimizer_kwargs
+            cls, kwargs = self.optimizer_class or TdAmsGrad, self.optimizer_kwargs
         # the entropy optimizer may be absent (a fixed ent_coef, an on-policy agent); other names are typos
         unknown = sorted(name for name in self.only if name not in optimizers and name != ENTROPY_OPTIMIZER)
         if unknown:

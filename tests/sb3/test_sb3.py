@@ -305,12 +305,14 @@ def test_records_land_every_log_freq_steps_and_tracking_starts_fresh() -> None:
 def test_the_rate_callback_warns_when_the_agent_has_no_damsgrad() -> None:
     model = make_model("ppo")  # e.g. an Adam agent that rl_zoo3 -i continued with a td-AmsGrad YAML
     # or a trial of rl_zoo3 -optimize without the package's samplers: the warning names both causes
-    with pytest.warns(UserWarning, match=r"no DAmsGrad \({'policy.optimizer': 'Adam'}\).*--gym-packages sb3_damsgrad.tuning"):
+    with pytest.warns(
+        UserWarning, match=r"no DAmsGrad \({'policy.optimizer': 'Adam'}\).*--gym-packages sb3_damsgrad.zoo.tuning"
+    ):
         model.learn(64, callback=VmaxReplacementCallback(log_freq=32))
 
 
 def test_second_momentum_diagnostics_against_the_state() -> None:
-    from sb3_damsgrad.callbacks import second_momentum_diagnostics
+    from sb3_damsgrad.sb3.callbacks import second_momentum_diagnostics
 
     p = torch.zeros(3, dtype=torch.float64)
     optimizer = DAmsGrad([p], lr=0.01, betas=(0.9, 0.99), beta3=0.999, k_dof=math.inf)
@@ -605,3 +607,30 @@ def test_an_agent_with_the_compiled_reduction_saves_loads_and_keeps_it(tmp_path:
     compiled_calls.clear()
     loaded.learn(16, reset_num_timesteps=False)
     assert 90_000 in compiled_calls
+
+
+def test_the_default_swap_after_load_resumes_the_saved_entropy_optimizer_as_trained(tmp_path: Path) -> None:
+    kwargs = dict(beta3=0.9995)
+    model = make_model("sac", optimizer_class=DAmsGrad, optimizer_kwargs=kwargs)
+    model.learn(64, callback=SwapOptimizerCallback("d-amsgrad", optimizer_kwargs=kwargs))
+    model.save(tmp_path / "agent")
+    loaded = SAC.load(tmp_path / "agent", device="cpu", env=model.get_env())
+    assert type(loaded.ent_coef_optimizer) is torch.optim.Adam  # SB3 rebuilds it as Adam over the saved state
+    loaded.learn(10, callback=SwapOptimizerCallback(), reset_num_timesteps=False)
+    entropy = loaded.ent_coef_optimizer
+    assert isinstance(entropy, DAmsGrad)
+    assert [(g["beta3"], g["k_dof"]) for g in entropy.param_groups] == [(0.9995, math.inf)]
+
+
+def test_the_default_swap_of_a_fresh_adam_takes_td_amsgrad() -> None:
+    model = make_model("sac")
+    model.learn(40, callback=SwapOptimizerCallback())
+    assert type(model.ent_coef_optimizer) is TdAmsGrad
+
+
+def test_an_optimizer_instance_given_for_its_class_is_refused_in_one_line() -> None:
+    with pytest.raises(TypeError, match=r"pass the class itself: policy_kwargs=dict\(optimizer_class=TdAmsGrad\)"):
+        make_model("sac", optimizer_class=TdAmsGrad())
+    instance = TdAmsGrad([torch.nn.Parameter(torch.zeros(1))])
+    with pytest.raises(TypeError, match="give SB3 the class"):
+        make_model("ppo", optimizer_class=instance)

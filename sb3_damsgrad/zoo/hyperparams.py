@@ -2,7 +2,7 @@
 
 ``hyperparams/<algo>.yml`` (td-AmsGrad) and ``hyperparams/variants/<variant>/<algo>.yml`` are
 written by :func:`write_hyperparams` from the YAMLs that ship with the installed rl_zoo3, so they
-cannot drift from them; ``python -m sb3_damsgrad.zoo`` writes them again.
+cannot drift from them; ``python -m sb3_damsgrad.zoo.hyperparams`` writes them again.
 
 rl_zoo3 evaluates a YAML's ``policy_kwargs`` string inside its own module, where ``sb3_damsgrad``
 is not imported; the strings therefore reach the optimizer through the builtin
@@ -22,15 +22,15 @@ from typing import Any
 
 import yaml
 
-from sb3_damsgrad.callbacks import POLICY_OPTIMIZER, validate_log_freq
-from sb3_damsgrad.presets import PRESETS
-from sb3_damsgrad.variants import TORCH_ADAM, check_beta3
+from sb3_damsgrad.optim.presets import PRESETS
+from sb3_damsgrad.sb3.callbacks import POLICY_OPTIMIZER, validate_log_freq
 
 __all__ = [
     "ALGOS",
     "ENVS",
     "TORCH_ADAM",
     "VARIANTS",
+    "check_beta3",
     "check_override_names",
     "damsgrad_hyperparams",
     "policy_kwargs_string",
@@ -38,6 +38,8 @@ __all__ = [
     "zoo_hyperparams",
 ]
 
+#: the variant name of SB3's own default optimizer, torch.optim.Adam
+TORCH_ADAM = "torch-adam"
 #: the algorithms and PyBullet pendulum tasks ``hyperparams/`` covers
 ALGOS = ("ppo", "sac", "td3", "tqc")
 ENVS = ("InvertedPendulumBulletEnv-v0", "InvertedPendulumSwingupBulletEnv-v0", "InvertedDoublePendulumBulletEnv-v0")
@@ -59,6 +61,17 @@ SB3_ADAM_KWARGS: dict[str, dict[str, Any]] = {
 }
 DEFAULT_VARIANT = "td-amsgrad"
 DEFAULT_LOG_FREQ = 1000
+
+
+def check_beta3(beta3: float) -> float:
+    """``beta3``, or a ``ValueError`` naming it unless it lies in [0, 1]. The optimizer refuses it
+    too, but only once its variant trains, after the variants before it.
+
+    :param beta3: a variant's ``beta3``
+    """
+    if not 0.0 <= beta3 <= 1.0:
+        raise ValueError(f"beta3={beta3!r} must be in [0, 1]")
+    return beta3
 
 
 def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
@@ -226,7 +239,7 @@ def damsgrad_hyperparams(
 def _yaml_text(algo: str, variant: str) -> str:
     header = (
         f"# {variant} for {algo.upper()}: rl_zoo3's tuned hyperparameters with only the optimizer changed.\n"
-        "# Written by `python -m sb3_damsgrad.zoo` (sb3_damsgrad/zoo.py); do not edit by hand.\n"
+        "# Written by `python -m sb3_damsgrad.zoo` (sb3_damsgrad/zoo/hyperparams.py); do not edit by hand.\n"
     )
     notes = "".join(f"# {env}: rl_zoo3 has no entry; {src}'s values are used.\n" for env, src in SOURCE_ENV.items())
     table = {env: damsgrad_hyperparams(algo, env, variant) for env in ENVS}

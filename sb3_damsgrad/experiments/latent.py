@@ -65,12 +65,19 @@ from matplotlib.figure import Figure
 from torch import nn
 from tqdm.auto import tqdm
 
-from sb3_damsgrad.arguments import non_negative_int, positive_int
-from sb3_damsgrad.nonstationary import check_seeds, make_network, stream_seeds
-from sb3_damsgrad.optimizer import validate_learning
-from sb3_damsgrad.rastrigin import markdown_table
-from sb3_damsgrad.rl import improvements, interval_estimates, paired_differences
-from sb3_damsgrad.variants import Variant, add_variant_options, display_name, expand_variants, parse_variant, timescale
+from sb3_damsgrad.experiments.common.arguments import non_negative_int, positive_int
+from sb3_damsgrad.experiments.common.variants import (
+    Variant,
+    add_variant_options,
+    display_name,
+    expand_variants,
+    parse_variant,
+    timescale,
+)
+from sb3_damsgrad.experiments.nonstationary import check_seeds, make_network, stream_seeds
+from sb3_damsgrad.experiments.rastrigin import markdown_table
+from sb3_damsgrad.experiments.rl import improvements, interval_estimates, paired_differences
+from sb3_damsgrad.optim.damsgrad import validate_learning
 
 __all__ = [
     "GAITS",
@@ -701,7 +708,7 @@ def run(
     """Train every variant with every seed, then write the tables, the figure and the report.
 
     :param output_dir: folder for the outputs (created if missing)
-    :param variants: the variants, or their names (see :func:`~sb3_damsgrad.variants.parse_variant`)
+    :param variants: the variants, or their names (see :func:`~sb3_damsgrad.experiments.common.variants.parse_variant`)
     :param seeds: one run per seed and variant
     :param config: the model, data and schedule; ``None`` for :class:`Config`'s defaults
     :param jobs: parallel processes

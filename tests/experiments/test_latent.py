@@ -13,8 +13,9 @@ import pandas as pd
 import pytest
 import torch
 
-from sb3_damsgrad.__main__ import main
-from sb3_damsgrad.latent import (
+from sb3_damsgrad.experiments.cli import main
+from sb3_damsgrad.experiments.common.variants import display_name, parse_variant
+from sb3_damsgrad.experiments.latent import (
     GAITS,
     METRICS,
     Config,
@@ -30,8 +31,7 @@ from sb3_damsgrad.latent import (
     train,
     windows,
 )
-from sb3_damsgrad.nonstationary import stream_seeds
-from sb3_damsgrad.variants import display_name, parse_variant
+from sb3_damsgrad.experiments.nonstationary import stream_seeds
 
 UPDATES = 120
 TINY = [

@@ -14,8 +14,9 @@ from typing import Any
 
 import torch
 
-from sb3_damsgrad.optimizer import DAmsGrad
-from sb3_damsgrad.presets import preset
+from sb3_damsgrad.optim.damsgrad import DAmsGrad
+from sb3_damsgrad.optim.presets import preset, preset_hyperparameters
+from sb3_damsgrad.zoo.hyperparams import TORCH_ADAM, check_beta3
 
 __all__ = [
     "TORCH_ADAM",
@@ -30,9 +31,6 @@ __all__ = [
     "timescale",
     "variant_argument",
 ]
-
-#: the variant name of SB3's own default optimizer, torch.optim.Adam
-TORCH_ADAM = "torch-adam"
 
 _DISPLAY_NAMES = {
     "adam": "Adam",
@@ -90,8 +88,8 @@ class Variant:
         """
         if self.preset == TORCH_ADAM:
             return None, float("inf")
-        defaults = self.make([torch.zeros(1)], lr=1e-3, betas=betas).defaults
-        return float(defaults["beta3"]), float(defaults["k_dof"])
+        beta3, k_dof = preset_hyperparameters(self.preset, betas)
+        return (beta3 if self.beta3 is None else float(self.beta3)), k_dof
 
     @property
     def folder(self) -> str:
@@ -159,17 +157,6 @@ def add_variant_options(parser: argparse.ArgumentParser, variants: Sequence[str]
         metavar="BETA3",
         help=f"extra beta3 values, each added as {swept} (none: give the option alone)",
     )
-
-
-def check_beta3(beta3: float) -> float:
-    """``beta3``, or a ``ValueError`` naming it unless it lies in [0, 1]. The optimizer refuses it
-    too, but only once its variant trains, after the variants before it.
-
-    :param beta3: a variant's ``beta3``
-    """
-    if not 0.0 <= beta3 <= 1.0:
-        raise ValueError(f"beta3={beta3!r} must be in [0, 1]")
-    return beta3
 
 
 def _with_beta3(key: str, beta3: float) -> Variant:

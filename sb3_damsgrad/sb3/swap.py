@@ -13,8 +13,8 @@ import torch
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.save_util import recursive_getattr, recursive_setattr
 
-from sb3_damsgrad.optimizer import DAmsGrad, validate_flag
-from sb3_damsgrad.presets import preset
+from sb3_damsgrad.optim.damsgrad import DAmsGrad, validate_flag
+from sb3_damsgrad.optim.presets import optimizer_defaults, preset
 
 __all__ = [
     "ENTROPY_OPTIMIZER",
@@ -171,7 +171,7 @@ def _own_hyperparameters(
     own = {key: value for key, value in optimizer_kwargs.items() if key in group}
     if keep_loaded or not issubclass(cls, DAmsGrad):
         return own
-    defaults = cls([torch.zeros(1)], **{"betas": group["betas"], **optimizer_kwargs}).defaults
+    defaults = optimizer_defaults(cls, **{"betas": group["betas"], **optimizer_kwargs})
     return {"beta3": defaults["beta3"], "k_dof": defaults["k_dof"], **own}
 
 

@@ -1,7 +1,7 @@
 """``sb3-damsgrad rl``: benchmark optimizers on existing SB3 agents with the RL Zoo, report with rliable.
 
 For every algo x env x optimizer variant x seed, one ``python -m rl_zoo3.train`` run with rl_zoo3's
-tuned hyperparameters where only the optimizer differs (:mod:`sb3_damsgrad.zoo`), periodic
+tuned hyperparameters where only the optimizer differs (:mod:`sb3_damsgrad.zoo.hyperparams`), periodic
 evaluation (rl_zoo3's EvalCallback) and TensorBoard logs (the replacement rate of
 :class:`~sb3_damsgrad.VmaxReplacementCallback`). Runs go in parallel processes (``--jobs``) or on a
 dask cluster (``--backend dask``); a finished run (its ``run.json`` exists) is skipped when the
@@ -41,9 +41,9 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from sb3_damsgrad.arguments import positive_int, zoo_hyperparameter
-from sb3_damsgrad.variants import TORCH_ADAM, Variant, beta3_argument, expand_variants, variant_argument
-from sb3_damsgrad.zoo import ENVS, check_override_names, damsgrad_hyperparams
+from sb3_damsgrad.experiments.common.arguments import positive_int, zoo_hyperparameter
+from sb3_damsgrad.experiments.common.variants import TORCH_ADAM, Variant, beta3_argument, expand_variants, variant_argument
+from sb3_damsgrad.zoo.hyperparams import ENVS, check_override_names, damsgrad_hyperparams
 
 __all__ = ["Run", "RunConfig", "add_arguments", "check_resumable", "main", "plan", "report", "run_all", "saved_results"]
 

@@ -7,7 +7,7 @@ module wraps each sampler so that it also samples ``beta3`` and ``k_dof`` and tr
 :class:`~sb3_damsgrad.DAmsGrad`::
 
     rl_zoo3 train --algo sac --env InvertedPendulumBulletEnv-v0 -conf hyperparams/sac.yml \
-        -optimize --n-trials 20 --gym-packages sb3_damsgrad.tuning
+        -optimize --n-trials 20 --gym-packages sb3_damsgrad.zoo.tuning
 
 The search: ``1 - beta3`` log-uniform in [1e-6, 1e-3] (trial parameter ``one_minus_beta3``), from
 ``beta3 = beta2`` (SB3's 0.999: t-Adam; any smaller ``beta3`` is that same optimizer, a region the
@@ -16,7 +16,7 @@ sampler would spend trials on) to a memory of 1e6 updates, and ``k_dof`` log-uni
 
 Re-training a trial (``--storage S --study-name N --trial-id K``; rl_zoo3 2.9 loads from the study
 only with ``--trial-id``, and without it trains the YAML's hyperparameters) goes through rl_zoo3's
-``HYPERPARAMS_CONVERTER``, which this module wraps too: with ``--gym-packages sb3_damsgrad.tuning``
+``HYPERPARAMS_CONVERTER``, which this module wraps too: with ``--gym-packages sb3_damsgrad.zoo.tuning``
 on that command as well, the trial's ``one_minus_beta3`` and ``k_dof`` become the same d-AmsGrad
 optimizer it was tuned with (without it, rl_zoo3 fails on the unknown ``one_minus_beta3``). rl_zoo3
 ignores ``--trial-id 0``: it tests the id for truth.
@@ -31,8 +31,8 @@ from typing import Any
 import optuna
 from rl_zoo3 import hyperparams_opt
 
-from sb3_damsgrad.optimizer import DAmsGrad
-from sb3_damsgrad.zoo import NO_OPTIMIZER_ALGOS, SB3_ADAM_KWARGS
+from sb3_damsgrad.optim.damsgrad import DAmsGrad
+from sb3_damsgrad.zoo.hyperparams import NO_OPTIMIZER_ALGOS, SB3_ADAM_KWARGS
 
 __all__ = ["install", "sample_optimizer_params"]
 
@@ -85,7 +85,9 @@ def _converting_optimizer(converter: _Converter, algo: str) -> _Converter:
             return converter(params)  # a trial tuned without this module: rl_zoo3's optimizer, as it was tuned
         missing = [name for name in ("one_minus_beta3", "k_dof") if name not in params]
         if missing:
-            raise ValueError(f"the trial's params {sorted(params)} lack {missing}: it was not tuned with sb3_damsgrad.tuning")
+            raise ValueError(
+                f"the trial's params {sorted(params)} lack {missing}: it was not tuned with sb3_damsgrad.zoo.tuning"
+            )
         params = dict(params)
         optimizer_params = _optimizer_params(params.pop("one_minus_beta3"), params.pop("k_dof"))
         return _with_damsgrad(converter(params), optimizer_params, algo)

@@ -36,9 +36,9 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 from tqdm.auto import tqdm
 
-from sb3_damsgrad.arguments import non_negative_int, positive_int
-from sb3_damsgrad.presets import PRESETS, preset
-from sb3_damsgrad.variants import display_name
+from sb3_damsgrad.experiments.common.arguments import non_negative_int, positive_int
+from sb3_damsgrad.experiments.common.variants import display_name
+from sb3_damsgrad.optim.presets import PRESETS, preset, preset_hyperparameters
 
 __all__ = [
     "START",
@@ -103,7 +103,7 @@ def default_k_dof(variant: str) -> float:
 
     :param variant: a preset name
     """
-    return float(preset(variant)([torch.zeros(1)]).defaults["k_dof"])
+    return preset_hyperparameters(variant)[1]
 
 
 def optimize(

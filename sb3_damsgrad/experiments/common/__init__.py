@@ -1,0 +1,1 @@
+"""What the experiments share: variants, command-line types, tables, statistics and provenance."""
