@@ -13,7 +13,14 @@ from pathlib import Path
 import torch
 
 #: the modules of ``sb3_damsgrad`` the benchmarks run (their hash goes into the reports)
-MEASURED_MODULES = ("optimizer.py", "presets.py", "callbacks.py", "agents.py")
+MEASURED_MODULES = (
+    "optim/damsgrad.py",
+    "optim/functional.py",
+    "optim/t_momentum.py",
+    "optim/presets.py",
+    "sb3/callbacks.py",
+    "sb3/swap.py",
+)
 
 
 def usable_cores() -> set[int]:

@@ -32,10 +32,10 @@ def chunking(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) ->
     CPU tensors). ``compiled``: the same, with DAmsGrad's ``compiled`` on by default, so that the
     tensors above 4 elements take the reduction inductor compiles instead of the chunks."""
     if request.param != "whole":
-        import sb3_damsgrad.optim.damsgrad
+        from sb3_damsgrad.optim import t_momentum
 
-        monkeypatch.setattr(sb3_damsgrad.optim.damsgrad, "_CHUNK", 4)
-        monkeypatch.setattr(sb3_damsgrad.optim.damsgrad, "_BATCHED", 2)
+        monkeypatch.setattr(t_momentum, "_CHUNK", 4)
+        monkeypatch.setattr(t_momentum, "_BATCHED", 2)
     if request.param == "compiled":
         from sb3_damsgrad import DAmsGrad
 
@@ -46,9 +46,9 @@ def chunking(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) ->
 @pytest.fixture
 def compiled_calls(monkeypatch: pytest.MonkeyPatch) -> list[int]:
     """The sizes the compiled t-momentum reduction is called with, in order (the function that
-    ``sb3_damsgrad.optim.damsgrad._compiled_distance`` returns, spied on); the check that it compiles
+    ``sb3_damsgrad.optim.t_momentum._compiled_distance`` returns, spied on); the check that it compiles
     calls it with size 2."""
-    import sb3_damsgrad.optim.damsgrad as optimizer_module
+    from sb3_damsgrad.optim import t_momentum as optimizer_module
 
     compiled = optimizer_module._compiled_distance()
     calls: list[int] = []

@@ -15,7 +15,7 @@ from conftest import PATHS, TORCH_PATHS
 from reference import ReferenceDAmsGrad
 
 from sb3_damsgrad import PRESETS, AmsGrad, DAmsGrad, PlainAdam, TAdam, TAmsGrad, TdAmsGrad, preset
-from sb3_damsgrad.optim.damsgrad import IMPLEMENTATIONS
+from sb3_damsgrad.optim.functional import IMPLEMENTATIONS
 
 SHAPES = [(5, 3), (7,), (2, 3, 4), (1,)]
 
@@ -1047,7 +1047,7 @@ def test_the_t_momentum_reads_nothing_back_to_the_host() -> None:
 
 def test_where_segment_reduce_has_no_kernel_each_tensor_is_reduced_on_its_own(monkeypatch: pytest.MonkeyPatch) -> None:
     """MPS has no torch.segment_reduce: there the small tensors go the large ones' way, to the same weights."""
-    from sb3_damsgrad.optim import damsgrad as module
+    from sb3_damsgrad.optim import t_momentum as module
 
     shapes, stream = [(5, 3), (7,), (300,)], gradient_stream([(5, 3), (7,), (300,)], 6, seed=5)
     results = []
@@ -1066,7 +1066,7 @@ def test_the_fused_t_momentum_is_refused_where_the_kernel_rounds_its_bias_correc
     """MPS's fused kernel takes beta1 as a float32: the t-momentum's 1 - 2^-24 would lose its bias
     correction. Such devices (here the meta device, posing as one) default to foreach, and fused=True
     with a finite k_dof is refused; with k_dof = inf the kernel is torch's AMSGrad, and serves."""
-    from sb3_damsgrad.optim import damsgrad as module
+    from sb3_damsgrad.optim import functional as module
 
     monkeypatch.setattr(module, "_get_fused_kernels_supported_devices", lambda: ["cpu", "cuda", "meta"])
     meta = torch.zeros(4, device="meta")
@@ -1272,7 +1272,7 @@ def test_the_compiled_reduction_of_large_cpu_tensors_follows_the_reference(path:
 def test_the_compiled_reduction_of_float32_sums_in_float64() -> None:
     """Inductor's float32 sum of millions of elements is off by about 1e-5 relative; in float64 the
     distance of float32 tensors is as exact as their float64 arithmetic allows."""
-    import sb3_damsgrad.optim.damsgrad as optimizer_module
+    from sb3_damsgrad.optim import t_momentum as optimizer_module
 
     generator = torch.Generator().manual_seed(0)
     g, m, v = (torch.rand(3_000_000, generator=generator) for _ in range(3))
@@ -1287,7 +1287,7 @@ def _failing_compiler(*args: object) -> torch.Tensor:
 
 
 def test_a_compiler_that_fails_is_reported_before_anything_changes(monkeypatch: pytest.MonkeyPatch) -> None:
-    import sb3_damsgrad.optim.damsgrad as optimizer_module
+    from sb3_damsgrad.optim import t_momentum as optimizer_module
 
     monkeypatch.setattr(optimizer_module, "_compiled_distance", lambda: _failing_compiler)
     small, large = torch.ones(3), torch.ones(70_000)
@@ -1370,7 +1370,7 @@ def test_a_compiled_step_with_the_compiled_reduction_matches_the_eager_one(path:
 def test_a_compile_that_fails_after_the_first_step_changes_nothing(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """After ``torch._dynamo.reset()`` the reduction compiles again, inside a step whose buckets are
     cached (and so not checked again): it runs before anything in the step changes."""
-    import sb3_damsgrad.optim.damsgrad as optimizer_module
+    from sb3_damsgrad.optim import t_momentum as optimizer_module
 
     params = [torch.randn(300, 250), torch.randn(10)]
     optimizer = DAmsGrad(params, k_dof=1.0, beta3=0.99, compiled=True, **PATHS[path])
@@ -1393,7 +1393,7 @@ def test_a_compile_that_fails_after_the_first_step_changes_nothing(path: str, mo
 def test_the_compile_check_follows_each_buckets_own_path(monkeypatch: pytest.MonkeyPatch) -> None:
     """A tensor subclass makes the group's path the loop, but the plain large tensor's bucket still
     steps fused, with the compiled reduction: it is checked before anything changes."""
-    import sb3_damsgrad.optim.damsgrad as optimizer_module
+    from sb3_damsgrad.optim import t_momentum as optimizer_module
 
     class Subclass(torch.Tensor):
         pass
@@ -1413,7 +1413,7 @@ def test_the_compile_check_follows_each_buckets_own_path(monkeypatch: pytest.Mon
 def test_with_dynamo_disabled_the_compiled_reduction_takes_the_chunks(monkeypatch: pytest.MonkeyPatch) -> None:
     """``TORCH_COMPILE_DISABLE=1`` would run the compiled function eagerly, on whole-tensor
     temporaries, slower than the chunks: the chunks then serve, with the same results as compiled=False."""
-    import sb3_damsgrad.optim.damsgrad as optimizer_module
+    from sb3_damsgrad.optim import t_momentum as optimizer_module
 
     runs = []
     for compiled in (False, True):

@@ -1,0 +1,460 @@
+"""d-AmsGrad over lists of tensors, as ``torch.optim.adam.adam``: :func:`damsgrad` picks one of three paths.
+
+- ``_single_tensor_damsgrad``: one tensor at a time (any tensor, any device);
+- ``_multi_tensor_damsgrad``: ``torch._foreach_*`` ops over all tensors of one device and dtype;
+- ``_fused_damsgrad``: torch's fused Adam kernel (CPU and CUDA), the fastest where it serves.
+
+Each is stateless: it reads and updates the tensors it is given. What the foreach and fused paths
+can reuse between steps over the same tensors (the t-momentum's index tensors and scratch buffers,
+the fused path's step counts on the host) is an optional :class:`Workspace` built by
+:func:`damsgrad_workspace`; :class:`~sb3_damsgrad.DAmsGrad` keeps one per device and dtype.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, cast
+
+import torch
+from torch import Tensor
+from torch.optim.optimizer import _default_to_fused_or_foreach, _get_fused_kernels_supported_devices, _get_value
+
+from sb3_damsgrad.optim import t_momentum
+from sb3_damsgrad.optim.t_momentum import HALF_DTYPES, DistanceCache, accumulation_dtype, distance_cache
+
+__all__ = ["IMPLEMENTATIONS", "Workspace", "check_fused", "damsgrad", "damsgrad_workspace", "select_path"]
+
+#: the fused path's t-momentum runs torch's kernel with this beta1 (see _fused_damsgrad): the float32
+#: number closest below 1, so the kernel's own (1 - beta1) * g is as small as a float32 kernel can take
+_KERNEL_BETA1 = 1.0 - 2.0**-24
+#: the devices whose fused Adam kernel computes its bias corrections in float64, as the fused
+#: t-momentum needs (MPS's takes beta1 as a float32), and the devices the default picks fused on
+_T_FUSED_DEVICES = ("cpu", "cuda")
+
+
+@dataclass
+class Workspace:
+    """What a step over the same tensors of one device and dtype reuses; built by :func:`damsgrad_workspace`.
+
+    It serves while the same tensors are passed (each updated in place); build a new one when any
+    of them is replaced, or the tensors are laid out anew in memory.
+
+    :param distances: the t-momentum reduction's index tensors, scratch buffers and chunk views
+        (``None`` with ``k_dof = inf``)
+    :param t_weight_stack: a vector whose rows are the ``t_weights`` passed (their ``unbind()``), so
+        that every ``W`` is updated in one op; ``None``: they are stacked and copied back at each step
+    :param host_steps: the fused path's ``state_steps`` values on the host (the kernel's bias
+        correction needs them, and reading a GPU's would sync); each fused step advances them
+    """
+
+    distances: DistanceCache | None = None
+    t_weight_stack: Tensor | None = None
+    host_steps: list[float] | None = None
+
+
+def damsgrad_workspace(
+    params: list[Tensor],
+    exp_avgs: list[Tensor],
+    exp_avg_sqs: list[Tensor],
+    state_steps: list[Tensor],
+    t_weights: list[Tensor] | None = None,
+    *,
+    k_dof: float,
+    fused: bool,
+) -> Workspace:
+    """Build a :class:`Workspace` for a step over these tensors (one device and dtype).
+
+    :param params: the parameters
+    :param exp_avgs: each tensor's ``m``
+    :param exp_avg_sqs: each tensor's ``v``
+    :param state_steps: each tensor's step count (read once, for the fused path)
+    :param t_weights: each tensor's ``W``, to stack; the caller then passes the stack's rows as ``t_weights``
+    :param k_dof: t-Adam's degrees of freedom (``math.inf``: no t-momentum)
+    :param fused: whether the fused path will step them
+    """
+    if fused:
+        for tensors in (exp_avgs, exp_avg_sqs):
+            for p, t in zip(params, tensors):
+                if t.stride() != p.stride():
+                    raise ValueError(
+                        f"the fused path needs each moment laid out in memory as its parameter: got strides {t.stride()} "
+                        f"for a parameter's {p.stride()} (make them with torch.zeros_like(param))"
+                    )
+    finite = not math.isinf(k_dof)
+    stack = None
+    if t_weights is not None:
+        stack = torch.stack([w.to(accumulation_dtype(exp_avgs[0].dtype)) for w in t_weights])
+    return Workspace(
+        distances=distance_cache(exp_avgs, exp_avg_sqs) if finite else None,
+        t_weight_stack=stack,
+        host_steps=torch.stack(state_steps).tolist() if fused else None,
+    )
+
+
+def is_dense(tensor: Tensor) -> bool:
+    """Whether the tensor's elements fill its memory without gaps or overlaps, in any order of dimensions."""
+    expected = 1
+    for stride, size in sorted((st, n) for st, n in zip(tensor.stride(), tensor.shape) if n != 1):
+        if size == 0:
+            return True
+        if stride != expected:
+            return False
+        expected *= size
+    return True
+
+
+def select_path(params: list[Tensor], *, foreach: bool | None, fused: bool | None) -> str:
+    """The path for these parameters: forced by ``fused`` / ``foreach``, or the fastest one that
+    serves them (fused, then foreach, then the per-tensor loop).
+
+    :return: a key of :data:`IMPLEMENTATIONS`
+    """
+    if fused:
+        return "fused"
+    if foreach is not None:
+        return "foreach" if foreach else "single_tensor"
+    use_fused, use_foreach = _default_to_fused_or_foreach(params, differentiable=False, use_fused=fused is None)
+    # elsewhere (MPS, XPU) torch's kernel is not what this project has tested, nor one torch defaults to
+    if use_fused and all(is_dense(p) and p.device.type in _T_FUSED_DEVICES for p in params):
+        return "fused"
+    native = all(type(p) in (Tensor, torch.nn.Parameter) for p in params)
+    return "foreach" if use_foreach or native else "single_tensor"
+
+
+def check_fused(p: Tensor, k_dof: float) -> None:
+    """Raise a ``RuntimeError`` unless the fused path can step ``p``."""
+    devices = _get_fused_kernels_supported_devices()
+    if p.device.type not in devices or not torch.is_floating_point(p) or p.is_complex():
+        raise RuntimeError(
+            f"fused=True needs real floating point parameters on one of {devices}; got {p.dtype} on {p.device.type}"
+        )
+    if not math.isinf(k_dof) and p.device.type not in _T_FUSED_DEVICES:
+        raise RuntimeError(
+            f"fused=True with a finite k_dof needs parameters on one of {_T_FUSED_DEVICES}, not {p.device.type}: "
+            "the t-momentum runs torch's kernel with beta1 = 1 - 2^-24, whose bias correction needs the float64 "
+            "arithmetic of those devices' kernels (use foreach=True)"
+        )
+    if not is_dense(p):
+        raise RuntimeError(
+            f"fused=True needs parameters without gaps in memory; got shape {tuple(p.shape)} with strides "
+            f"{p.stride()} (use foreach=True, or a contiguous copy of the parameter)"
+        )
+
+
+def _scalar(value: float, device: torch.device) -> float | Tensor:
+    """A scalar operand for ``torch._foreach_*`` ops.
+
+    CPU foreach ops loop over the tensors and wrap a Python number once per tensor; a 0-dim float64
+    tensor is wrapped once. In float32 and float64 both give the same result; a half-precision
+    tensor's foreach op rounds a Python number to its own dtype first, a tensor scalar it does not.
+    """
+    return torch.tensor(value, dtype=torch.float64) if device.type == "cpu" else value
+
+
+def _like(param: Tensor, tensor: Tensor) -> Tensor:
+    """``tensor``, or a copy of it laid out in memory as ``param`` is (strides included)."""
+    return tensor if tensor.stride() == param.stride() else torch.empty_like(param).copy_(tensor)
+
+
+def _count_replacements(counters: list[Tensor], exp_avg_sqs: list[Tensor], max_exp_avg_sqs: list[Tensor]) -> None:
+    """Add, per tensor, the number of elements whose ``v_max`` was replaced by ``v``.
+
+    After ``v_max <- max(beta3 * v_max, v)`` an element was replaced exactly where ``v_max == v``.
+    The counters are int64 tensors on the parameters' device: nothing syncs until they are read.
+    """
+    for counter, v, v_max in zip(counters, exp_avg_sqs, max_exp_avg_sqs):
+        counter.add_(torch.count_nonzero(torch.eq(v_max, v)))
+
+
+def _increment_steps(steps: list[Tensor]) -> None:
+    if steps[0].is_cpu:
+        # a CPU tensor scalar takes the fast overload instead of wrapping 1 once per tensor
+        torch._foreach_add_(steps, torch.tensor(1.0), alpha=1.0)
+    else:
+        torch._foreach_add_(steps, 1)
+
+
+def _t_weights_of(t_weights: list[Tensor], workspace: Workspace) -> tuple[Tensor, bool]:
+    """The weights as one vector in the accumulation dtype, and whether it must be copied back to ``t_weights``."""
+    if workspace.t_weight_stack is not None:
+        return workspace.t_weight_stack, False
+    distances = workspace.distances
+    acc_dtype = distances.counts.dtype if distances is not None else t_weights[0].dtype
+    return torch.stack([w.to(acc_dtype) for w in t_weights]), True
+
+
+def _t_momentum(
+    grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor], t_weights: list[Tensor], workspace: Workspace,
+    *, beta1: float, eps: float, k_dof: float, compiled: bool,
+) -> Tensor:  # fmt: skip
+    """:func:`~sb3_damsgrad.optim.t_momentum.t_momentum_weights` over the workspace's cache and stack."""
+    if workspace.distances is None:
+        workspace.distances = distance_cache(exp_avgs, exp_avg_sqs)
+    stack, copy_back = _t_weights_of(t_weights, workspace)
+    cache = workspace.distances
+    one_minus_beta_w = t_momentum.t_momentum_weights(
+        grads, exp_avgs, exp_avg_sqs, stack, beta1=beta1, eps=eps, k_dof=k_dof, cache=cache, compiled=compiled
+    )
+    if copy_back:
+        torch._foreach_copy_(t_weights, list(stack.unbind()))
+    return one_minus_beta_w
+
+
+def _single_tensor_damsgrad(
+    params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
+    max_exp_avg_sqs: list[Tensor], state_steps: list[Tensor], t_weights: list[Tensor],
+    *, lr: float, beta1: float, beta2: float, beta3: float, eps: float, weight_decay: float, k_dof: float,
+    compiled: bool = False, workspace: Workspace | None = None, replacement_counters: list[Tensor] | None = None,
+) -> None:  # fmt: skip
+    for i, param in enumerate(params):
+        grad, exp_avg, exp_avg_sq, max_exp_avg_sq = grads[i], exp_avgs[i], exp_avg_sqs[i], max_exp_avg_sqs[i]
+        step_t = state_steps[i]
+        step_t += 1
+        if weight_decay != 0:
+            grad = grad.add(param, alpha=weight_decay)
+        if math.isinf(k_dof):
+            exp_avg.lerp_(grad, 1 - beta1)
+        else:
+            # in float32 for half-precision tensors, as on the other paths: k_dof * d alone can exceed float16
+            acc_dtype = accumulation_dtype(param.dtype)
+            t_weight = t_weights[i]
+            d = max(grad.numel(), 1)  # as on the other paths: an empty tensor's weight stays finite
+            diff = grad.to(acc_dtype) - exp_avg
+            sq_dist = diff.square_().div_(exp_avg_sq.to(acc_dtype) + eps).sum()
+            w = (k_dof + 1.0) * d / (k_dof * d + sq_dist)
+            new_total = t_weight + w
+            exp_avg.lerp_(grad, (w / new_total).to(exp_avg.dtype))
+            t_weight.copy_(new_total * beta1)
+        exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+        if beta3 != 1.0:
+            max_exp_avg_sq.mul_(beta3)
+        torch.maximum(max_exp_avg_sq, exp_avg_sq, out=max_exp_avg_sq)
+        if replacement_counters is not None:
+            _count_replacements(replacement_counters[i : i + 1], [exp_avg_sq], [max_exp_avg_sq])
+
+        step = _get_value(step_t)
+        step_size = lr / (1 - beta1**step)
+        bias_correction2_sqrt = (1 - beta2**step) ** 0.5
+        denom = (max_exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(eps)
+        param.addcdiv_(exp_avg, denom, value=-step_size)
+
+
+# torch.compile(optimizer.step) runs it eagerly: traced, the step counts are tensors, and dynamo's
+# fake tensors fail on _foreach_addcdiv_ with a list of them (stacked, on a "meta" device)
+@torch._disable_dynamo
+def _multi_tensor_damsgrad(
+    params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
+    max_exp_avg_sqs: list[Tensor], state_steps: list[Tensor], t_weights: list[Tensor],
+    *, lr: float, beta1: float, beta2: float, beta3: float, eps: float, weight_decay: float, k_dof: float,
+    compiled: bool = False, workspace: Workspace | None = None, replacement_counters: list[Tensor] | None = None,
+) -> None:  # fmt: skip
+    # a compiled step hands a tensor lr over as it is (this function runs untraced)
+    lr = lr.item() if isinstance(lr, Tensor) else lr
+    if weight_decay != 0:
+        grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
+    if math.isinf(k_dof):
+        torch._foreach_lerp_(exp_avgs, grads, 1 - beta1)
+    else:
+        # before the step counts: where the compiled reduction fails (a compiler gone after dynamo's
+        # reset), nothing has changed
+        one_minus_beta_w = _t_momentum(
+            grads,
+            exp_avgs,
+            exp_avg_sqs,
+            t_weights,
+            workspace or Workspace(),
+            beta1=beta1,
+            eps=eps,
+            k_dof=k_dof,
+            compiled=compiled,
+        )
+        torch._foreach_lerp_(exp_avgs, grads, one_minus_beta_w.to(params[0].dtype).unbind())
+    _increment_steps(state_steps)
+    torch._foreach_mul_(exp_avg_sqs, beta2)
+    torch._foreach_addcmul_(exp_avg_sqs, grads, grads, 1 - beta2)
+    del grads
+    if beta3 != 1.0:
+        # v_max decays by the number v decays by above (torch's Adam gives beta2 as a Python number),
+        # which half precision rounds: so beta3 = beta2 keeps v_max = v, Adam, in every dtype
+        half = params[0].dtype in HALF_DTYPES
+        torch._foreach_mul_(max_exp_avg_sqs, beta3 if half else _scalar(beta3, params[0].device))
+    torch._foreach_maximum_(max_exp_avg_sqs, exp_avg_sqs)
+    if replacement_counters is not None:
+        _count_replacements(replacement_counters, exp_avg_sqs, max_exp_avg_sqs)
+
+    step_values = [_get_value(step) for step in state_steps]
+    step_sizes = [-lr / (1 - beta1**step) for step in step_values]
+    bias_correction2_sqrt = [(1 - beta2**step) ** 0.5 for step in step_values]
+    denom = torch._foreach_sqrt(max_exp_avg_sqs)
+    torch._foreach_div_(denom, bias_correction2_sqrt)
+    torch._foreach_add_(denom, eps)
+    torch._foreach_addcdiv_(params, exp_avgs, denom, step_sizes)
+
+
+def _fused_damsgrad(
+    params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
+    max_exp_avg_sqs: list[Tensor], state_steps: list[Tensor], t_weights: list[Tensor],
+    *, lr: float, beta1: float, beta2: float, beta3: float, eps: float, weight_decay: float, k_dof: float,
+    compiled: bool = False, workspace: Workspace | None = None, replacement_counters: list[Tensor] | None = None,
+) -> None:  # fmt: skip
+    if workspace is None:
+        workspace = damsgrad_workspace(params, exp_avgs, exp_avg_sqs, state_steps, k_dof=k_dof, fused=True)
+    host_steps = cast(list[float], workspace.host_steps)
+    device = params[0].device
+    numels = [p.numel() for p in params]
+    # the kernel pairs elements in memory order: a gradient laid out otherwise than its parameter is copied
+    if not all(g.stride() == p.stride() for g, p in zip(grads, params)):
+        grads = [_like(p, g) for p, g in zip(params, grads)]
+    decayed_grads = grads
+    if not math.isinf(k_dof):
+        # first: where the compiled reduction fails (a compiler gone after dynamo's reset), nothing has changed
+        if weight_decay != 0:
+            decayed_grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
+        one_minus_beta_w = _t_momentum(
+            decayed_grads, exp_avgs, exp_avg_sqs, t_weights, workspace, beta1=beta1, eps=eps, k_dof=k_dof, compiled=compiled
+        )
+    # torch's fused AMSGrad kernel computes max(v_max, v): scaling v_max by beta3 first makes it d-AmsGrad.
+    if beta3 != 1.0:
+        torch._foreach_mul_(max_exp_avg_sqs, _scalar(beta3, device))
+    _increment_steps(state_steps)
+    host_steps = workspace.host_steps = [step + 1.0 for step in host_steps]
+    lists = (params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, state_steps)
+    kernel = dict(amsgrad=True, beta2=beta2, weight_decay=weight_decay, eps=eps, maximize=False)
+    everything = list(range(len(params)))
+    if math.isinf(k_dof):
+        _fused_adam(lists, everything, lr=lr, beta1=beta1, **kernel)
+    else:
+        alone: list[int] = []
+        if device.type == "cpu" and max(numels) > t_momentum._CHUNK:
+            # A large CPU tensor steps on its own with beta_w as the kernel's beta1, which saves a pass
+            # over m. Reading beta_w costs no device sync on the CPU.
+            # in float64: the kernel takes 1 - beta1 from it, and beta_w near 1 in float32 would round
+            # away the digits of 1 - beta_w that weigh an outlier's gradient
+            factors = (1.0 - one_minus_beta_w.double()).tolist()
+            for i, n in enumerate(numels):
+                # beta_w = 1 (w = 0: an infinite distance) would make that correction 0 / 0
+                if n > t_momentum._CHUNK and factors[i] < 1.0:
+                    correction = _bias_correction_ratio(factors[i], beta1, host_steps[i])
+                    _fused_adam(lists, [i], lr=lr * correction, beta1=factors[i], **kernel)
+                    alone.append(i)
+        rest = [i for i in everything if i not in alone] if alone else everything
+        if rest:
+            # The kernel applies m <- b * m + (1 - b) * g with b = _KERNEL_BETA1. Moving m beforehand
+            # to m' = m + c * (g - m), c = ((1 - beta_w) - (1 - b)) / b, makes that
+            # beta_w * m + (1 - beta_w) * g. With b close to 1, c lies in (-2^-24, 1]: m' barely
+            # extrapolates, so an outlier's g costs m only about 2^-48 |g| to cancellation (with
+            # b = beta1 = 0.9 its c would be near 1 - 1 / 0.9, and m' as large as 0.1 |g|). c is taken
+            # from 1 - beta_w, not as 1 - beta_w / b, which cancels for beta_w near 1.
+            rest_weights = one_minus_beta_w[rest] if alone else one_minus_beta_w
+            pre_weights = ((rest_weights - (1.0 - _KERNEL_BETA1)) / _KERNEL_BETA1).to(params[0].dtype).unbind()
+            torch._foreach_lerp_([exp_avgs[i] for i in rest], [decayed_grads[i] for i in rest], pre_weights)
+            # the lr's correction depends on the step count
+            by_step: dict[float, list[int]] = {}
+            for i in rest:
+                by_step.setdefault(host_steps[i], []).append(i)
+            for step, indices in by_step.items():
+                correction = _bias_correction_ratio(_KERNEL_BETA1, beta1, step)
+                _fused_adam(lists, indices, lr=lr * correction, beta1=_KERNEL_BETA1, **kernel)
+        del decayed_grads
+    if replacement_counters is not None:
+        _count_replacements(replacement_counters, exp_avg_sqs, max_exp_avg_sqs)
+
+
+def _bias_correction_ratio(kernel_beta1: float, beta1: float, step: float) -> float:
+    """``(1 - kernel_beta1**t) / (1 - beta1**t)``: torch's kernel divides ``lr`` by the first, so ``lr``
+    times this ratio divides the step by the second, the bias correction of the paper's ``beta1``."""
+    return (1.0 - kernel_beta1**step) / (1.0 - beta1**step)
+
+
+def _fused_adam(lists: tuple[list[Tensor], ...], indices: list[int], **hyperparameters: Any) -> None:
+    """torch's fused Adam kernel on the tensors at ``indices`` of each list (params, grads, m, v, v_max, steps)."""
+    if len(indices) != len(lists[0]):
+        lists = tuple([tensors[i] for i in indices] for tensors in lists)
+    torch._fused_adam_(*lists, **hyperparameters)
+
+
+_StepFunction = Callable[..., None]
+
+#: the paths by name (see :func:`damsgrad`): each takes the lists of tensors and the keyword arguments of :func:`damsgrad`
+IMPLEMENTATIONS: dict[str, _StepFunction] = {
+    "single_tensor": _single_tensor_damsgrad,
+    "foreach": _multi_tensor_damsgrad,
+    "fused": _fused_damsgrad,
+}
+
+
+def damsgrad(
+    params: list[Tensor],
+    grads: list[Tensor],
+    exp_avgs: list[Tensor],
+    exp_avg_sqs: list[Tensor],
+    max_exp_avg_sqs: list[Tensor],
+    state_steps: list[Tensor],
+    t_weights: list[Tensor],
+    *,
+    foreach: bool | None = None,
+    fused: bool | None = None,
+    compiled: bool = False,
+    workspace: Workspace | None = None,
+    replacement_counters: list[Tensor] | None = None,
+    lr: float | Tensor,
+    beta1: float,
+    beta2: float,
+    beta3: float,
+    eps: float,
+    weight_decay: float,
+    k_dof: float,
+) -> None:
+    """One d-AmsGrad step over lists of tensors, updating them in place (see :class:`~sb3_damsgrad.DAmsGrad`).
+
+    The arguments are those of ``torch.optim.adam.adam`` plus ``beta3``, ``k_dof`` and each tensor's
+    ``W`` (``t_weights``); hyperparameters are not validated here (:class:`~sb3_damsgrad.DAmsGrad` does).
+
+    :param params: the parameters
+    :param grads: their gradients
+    :param exp_avgs: each parameter's ``m`` (laid out in memory as the parameter, for the fused path)
+    :param exp_avg_sqs: each parameter's ``v``
+    :param max_exp_avg_sqs: each parameter's ``v_max``
+    :param state_steps: each parameter's step count, a 0-dim float tensor (on the parameter's device
+        for the fused path, float32 there, as torch's Adam keeps it)
+    :param t_weights: each parameter's ``W``, a 0-dim tensor in its accumulation dtype (float32 for
+        half precision); unused with ``k_dof = inf``
+    :param foreach: the multi-tensor path (``False``: the per-tensor loop); ``None`` with
+        ``fused=None``: the fastest path that serves the parameters
+    :param fused: torch's fused Adam kernel
+    :param compiled: reduce large CPU tensors' t-momentum distance in a loop ``torch.compile`` builds
+    :param workspace: what a step over the same tensors of one device and dtype reuses
+        (:func:`damsgrad_workspace`); ``None``: built for this step
+    :param replacement_counters: per parameter, a 0-dim int64 tensor to which the number of
+        elements whose ``v_max`` was replaced by ``v`` is added
+    :param lr: learning rate
+    :param beta1: decay rate of the first momentum
+    :param beta2: decay rate of the second momentum
+    :param beta3: decay rate of the maximum second momentum
+    :param eps: term added to the denominator, and to ``v`` in t-Adam's distance
+    :param weight_decay: L2 penalty added to the gradient
+    :param k_dof: t-Adam's degrees of freedom per element (``math.inf``: the usual momentum)
+    """
+    if not params:
+        return
+    path = select_path(params, foreach=foreach, fused=fused)
+    if path == "fused":
+        for p in params:
+            check_fused(p, k_dof)
+    lists = (params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, state_steps, t_weights)
+    kinds: dict[tuple[torch.device, torch.dtype], list[int]] = {}
+    for i, p in enumerate(params):
+        kinds.setdefault((p.device, p.dtype), []).append(i)
+    if workspace is not None and len(kinds) > 1:
+        raise ValueError("a workspace serves the tensors of one device and dtype: call damsgrad() once for each")
+    hyperparameters = dict(lr=lr, beta1=beta1, beta2=beta2, beta3=beta3, eps=eps, weight_decay=weight_decay, k_dof=k_dof)
+    for indices in kinds.values():
+        kind_lists = lists if len(kinds) == 1 else tuple([tensors[i] for i in indices] for tensors in lists)
+        counters = replacement_counters
+        if counters is not None and len(kinds) > 1:
+            counters = [counters[i] for i in indices]
+        IMPLEMENTATIONS[path](
+            *kind_lists, **hyperparameters, compiled=compiled, workspace=workspace, replacement_counters=counters
+        )
