@@ -22,12 +22,15 @@ from typing import Any
 
 import yaml
 
+from sb3_damsgrad.envs.registration import TASKS, base_env_id, monitor_keywords
 from sb3_damsgrad.optim.presets import PRESETS
 from sb3_damsgrad.sb3.callbacks import POLICY_OPTIMIZER, validate_log_freq
 
 __all__ = [
+    "ADAM_VARIANTS",
     "ALGOS",
     "ENVS",
+    "PEERS",
     "TORCH_ADAM",
     "VARIANTS",
     "check_beta3",
@@ -47,6 +50,20 @@ ENVS = ("InvertedPendulumBulletEnv-v0", "InvertedPendulumSwingupBulletEnv-v0", "
 SOURCE_ENV = {"InvertedPendulumBulletEnv-v0": "InvertedPendulumSwingupBulletEnv-v0"}
 #: every variant a YAML set can be written for
 VARIANTS = (TORCH_ADAM, *PRESETS)
+#: torch Adam with a peer's fix for non-stationary RL (:mod:`sb3_damsgrad.sb3.peers`): Adam-Rel (Ellis et al.
+#: 2024), the optimizer's state reset at each phase switch (Asadi et al. 2023), beta1 = beta2 (Dohare et al. 2024)
+PEERS = ("adam-rel", "reset-at-switch", "adam-equal-betas")
+#: the variants that train torch's Adam (no beta3)
+ADAM_VARIANTS = (TORCH_ADAM, *PEERS)
+#: the betas of adam-equal-betas (Dohare et al. set beta1 = beta2 = 0.99 for PPO)
+EQUAL_BETAS = (0.99, 0.99)
+#: Adam-Rel's reset period in gradient updates for off-policy agents on a task without phases
+ADAM_REL_PERIOD = 1000
+#: the callbacks of the peers, by module path (rl_zoo3 imports the module)
+PEER_CALLBACKS = {
+    "adam-rel": "sb3_damsgrad.sb3.peers.AdamRelCallback",
+    "reset-at-switch": "sb3_damsgrad.sb3.peers.ResetAtSwitchCallback",
+}
 #: rl_zoo3 algorithms without a gradient optimizer (ARS searches in parameter space)
 NO_OPTIMIZER_ALGOS = ("ars",)
 #: algorithms whose entropy coefficient has its own, hard-coded Adam
@@ -88,7 +105,8 @@ def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
         known = sorted(name for name in ZOO_ALGOS if folder.joinpath(f"{name}.yml").is_file())
         raise ValueError(f"rl_zoo3 has no hyperparameters for algo={algo!r}; it has {', '.join(known)}")
     table = yaml.load(folder.joinpath(f"{algo}.yml").read_text(), Loader=yaml.UnsafeLoader)  # as rl_zoo3 reads it
-    source = SOURCE_ENV.get(env_id, env_id)
+    base = base_env_id(env_id)  # a non-stationary task takes its PyBullet task's values
+    source = SOURCE_ENV.get(base, base)
     if source not in table and "atari" in table and _is_atari(env_id):
         source = "atari"  # as rl_zoo3 reads it: one entry for every Atari game
     if source not in table:
@@ -208,8 +226,9 @@ def damsgrad_hyperparams(
     :param log_freq: ``log_freq`` of :class:`~sb3_damsgrad.VmaxReplacementCallback`
     :param beta3: a ``beta3`` other than the preset's
     """
-    if variant not in VARIANTS:
-        raise ValueError(f"Unknown variant={variant!r}; choose one of {list(VARIANTS)}")
+    if variant not in (*VARIANTS, *PEERS):
+        raise ValueError(f"Unknown variant={variant!r}; choose one of {list(VARIANTS) + list(PEERS)}")
+    peer, variant = (variant, TORCH_ADAM) if variant in PEERS else (None, variant)
     log_freq = validate_log_freq(log_freq)  # here, not when rl_zoo3 builds the callback from the YAML
     if beta3 is not None:
         if variant == TORCH_ADAM:
@@ -233,6 +252,55 @@ def damsgrad_hyperparams(
             callbacks.append({"sb3_damsgrad.SwapOptimizerCallback": {"optimizer": POLICY_OPTIMIZER}})
         callbacks.append({"sb3_damsgrad.VmaxReplacementCallback": {"log_freq": log_freq}})
         params["callback"] = callbacks
+    return with_task_logs(env_id, with_peer(algo, env_id, peer, params))
+
+
+def with_peer(algo: str, env_id: str, peer: str | None, params: dict[str, Any]) -> dict[str, Any]:
+    """torch-adam's hyperparameters with a peer's fix: its callback, or adam-equal-betas' betas.
+
+    Adam-Rel resets at each rollout of an on-policy agent; an off-policy one resets at each phase
+    switch of a non-stationary task, else every :data:`ADAM_REL_PERIOD` updates.
+
+    :param algo: rl_zoo3 algorithm name
+    :param env_id: environment id
+    :param peer: a name from :data:`PEERS`, or ``None`` (``params`` unchanged)
+    :param params: torch-adam's hyperparameters
+    """
+    if peer is None:
+        return params
+    if peer == "adam-equal-betas":
+        optimizer_kwargs = {**SB3_ADAM_KWARGS.get(algo, {}), "betas": EQUAL_BETAS}
+        params["policy_kwargs"] = _with_optimizer_kwargs(params.get("policy_kwargs"), optimizer_kwargs)
+        return params
+    kwargs: dict[str, Any] = {}
+    if peer == "adam-rel":
+        kwargs["every"] = "rollout" if algo in ON_POLICY_ALGOS else ("switch" if env_id in TASKS else ADAM_REL_PERIOD)
+    params["callback"] = [*params.get("callback", []), {PEER_CALLBACKS[peer]: kwargs}]
+    return params
+
+
+def _with_optimizer_kwargs(zoo_policy_kwargs: str | None, optimizer_kwargs: dict[str, Any]) -> str:
+    """rl_zoo3's ``policy_kwargs`` string with ``optimizer_kwargs`` added (torch Adam's)."""
+    inner = (zoo_policy_kwargs or "dict()").strip()
+    if "optimizer_kwargs" in inner or not (inner.startswith("dict(") and inner.endswith(")")):
+        raise ValueError(f"cannot add optimizer_kwargs to policy_kwargs={zoo_policy_kwargs!r}")
+    body = inner[len("dict(") : -1].strip().removesuffix(",").rstrip()
+    extra = f"optimizer_kwargs=dict({', '.join(f'{key}={value!r}' for key, value in optimizer_kwargs.items())})"
+    return f"dict({body + ', ' if body else ''}{extra})"
+
+
+def with_task_logs(env_id: str, params: dict[str, Any]) -> dict[str, Any]:
+    """For a non-stationary task (:mod:`sb3_damsgrad.envs`): SB3's ``Monitor`` records each episode's
+    return in the task's own units and its phase, and :class:`~sb3_damsgrad.sb3.peers.PhaseLogCallback`
+    logs them; any other task's ``params`` unchanged.
+
+    :param env_id: environment id
+    :param params: the variant's hyperparameters
+    """
+    keywords = monitor_keywords(env_id)
+    if keywords:
+        params["monitor_kwargs"] = {"info_keywords": list(keywords)}
+        params["callback"] = [*params.get("callback", []), {"sb3_damsgrad.sb3.peers.PhaseLogCallback": {}}]
     return params
 
 

@@ -16,7 +16,7 @@ import torch
 
 from sb3_damsgrad.optim.damsgrad import DAmsGrad
 from sb3_damsgrad.optim.presets import preset, preset_hyperparameters
-from sb3_damsgrad.zoo.hyperparams import TORCH_ADAM, check_beta3
+from sb3_damsgrad.zoo.hyperparams import ADAM_VARIANTS, TORCH_ADAM, check_beta3
 
 __all__ = [
     "TORCH_ADAM",
@@ -76,8 +76,8 @@ class Variant:
         :param lr: learning rate
         :param betas: ``(beta1, beta2)``
         """
-        if self.preset == TORCH_ADAM:
-            raise ValueError("torch-adam is SB3's default optimizer, not a DAmsGrad preset")
+        if self.preset in ADAM_VARIANTS:
+            raise ValueError(f"{self.preset} trains SB3's default optimizer, not a DAmsGrad preset")
         kwargs: dict[str, Any] = {} if self.beta3 is None else {"beta3": self.beta3}
         return preset(self.preset)(params, lr=lr, betas=betas, track_replacements=True, **kwargs)
 
@@ -86,7 +86,7 @@ class Variant:
 
         :param betas: ``(beta1, beta2)``, which fix ``beta3`` of the Adam presets
         """
-        if self.preset == TORCH_ADAM:
+        if self.preset in ADAM_VARIANTS:
             return None, float("inf")
         beta3, k_dof = preset_hyperparameters(self.preset, betas)
         return (beta3 if self.beta3 is None else float(self.beta3)), k_dof
@@ -108,7 +108,7 @@ def variant_argument(name: str, torch_adam: bool = True) -> str:
         variant = parse_variant(name)
     except ValueError as error:
         raise argparse.ArgumentTypeError(str(error)) from None
-    if variant.preset == TORCH_ADAM and not torch_adam:
+    if variant.preset in ADAM_VARIANTS and not torch_adam:
         raise argparse.ArgumentTypeError("torch-adam is for `sb3-damsgrad rl`; here the variants are DAmsGrad presets")
     return name
 
@@ -175,9 +175,9 @@ def parse_variant(name: str) -> Variant:
     if match is None:
         raise ValueError(f"Cannot read variant name={name!r}: expected PRESET or PRESET(beta3=VALUE)")
     key = match.group(1).lower().replace("_", "-")
-    if key == TORCH_ADAM:
+    if key in ADAM_VARIANTS:  # torch Adam, alone or with a peer's fix (adam-rel, reset-at-switch, adam-equal-betas)
         if match.group(2) is not None:
-            raise ValueError("torch-adam takes no beta3")
+            raise ValueError(f"{key} takes no beta3")
         return Variant(key, key)
     preset(key)  # unknown presets fail here
     if match.group(2) is None:
@@ -204,7 +204,7 @@ def expand_variants(
     swept = [_with_beta3(base, b) for b in extra_beta3 for base in bases]
     variants: dict[tuple[str, float | None], Variant] = {}
     for variant in [*(parse_variant(name) for name in names), *swept]:
-        own = None if variant.preset == TORCH_ADAM else Variant(variant.preset, variant.preset).hyperparameters(betas)[0]
+        own = None if variant.preset in ADAM_VARIANTS else Variant(variant.preset, variant.preset).hyperparameters(betas)[0]
         same_as_preset = variant.beta3 is None or variant.beta3 == own
         # under the preset's own name, which the reports look the proposal up by
         plain = Variant(variant.preset, variant.preset) if same_as_preset else variant
