@@ -7,10 +7,14 @@ step with ``env_step == k * phase_steps + 1`` is the first of phase ``k``. At an
 ``info["original_return"]`` is its return in the task's own units (SB3's ``Monitor`` records it
 with ``info_keywords=("original_return",)``).
 
-An evaluation copy (``evaluation=True``, e.g. rl_zoo3's ``--eval-env-kwargs evaluation:True``)
-counts no steps of its own: it follows the training copies of the same ``clock`` in its process
-(rl_zoo3 builds both there), takes their phase at each reset, and reports rewards in the
-task's own units, so that an evaluation scores the current task in one unit throughout.
+An evaluation copy counts no steps of its own: it follows the training copies of the same
+``clock`` in its process (rl_zoo3 builds both there), takes their phase at each reset, and reports
+rewards in the task's own units, so that an evaluation scores the current task in one unit
+throughout. A copy is one when made with ``evaluation=True`` (rl_zoo3's ``--eval-env-kwargs
+evaluation:True``), or when the agent's own copies were claimed as the training ones
+(:meth:`ScheduledWrapper.claim_training`, which :class:`~sb3_damsgrad.sb3.peers.PhaseLogCallback`
+calls when training starts) and it is not among them: then rl_zoo3's or SB3's ``EvalCallback``
+scores each task as it is at the time.
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ __all__ = ["DYNAMICS_QUANTITIES", "DynamicsSchedule", "RewardScaleSchedule", "Sc
 
 #: the training copies of each clock in this process, which evaluation copies follow
 _TRAINING_COPIES: dict[str, weakref.WeakSet[ScheduledWrapper]] = {}
+#: the copies claimed as an agent's training copies, by clock
+_CLAIMED: dict[str, weakref.WeakSet[ScheduledWrapper]] = {}
 
 
 class ScheduledWrapper(gym.Wrapper):
@@ -56,14 +62,28 @@ class ScheduledWrapper(gym.Wrapper):
         if not self.evaluation:
             _TRAINING_COPIES.setdefault(self.clock, weakref.WeakSet()).add(self)
 
+    def claim_training(self) -> None:
+        """Mark this copy as one an agent trains on: the copies of its clock that are not claimed
+        then act as evaluation copies."""
+        if self.evaluation:
+            raise RuntimeError(f"an evaluation copy (evaluation=True) of clock={self.clock!r} cannot be claimed for training")
+        _CLAIMED.setdefault(self.clock, weakref.WeakSet()).add(self)
+
+    @property
+    def following(self) -> bool:
+        """Whether this copy is an evaluation copy: made as one, or not among the claimed training copies."""
+        claimed = _CLAIMED.get(self.clock)
+        return self.evaluation or (claimed is not None and len(claimed) > 0 and self not in claimed)
+
     def training_steps(self) -> int:
         """The steps of the training copies this copy follows (this copy's own, for a training copy).
 
         :raises RuntimeError: for an evaluation copy with no training copy of its clock in this process
         """
-        if not self.evaluation:
+        if not self.following:
             return self.steps
-        copies = list(_TRAINING_COPIES.get(self.clock, ()))
+        claimed = _CLAIMED.get(self.clock)
+        copies = list(claimed if claimed else _TRAINING_COPIES.get(self.clock, ()))
         if not copies:
             raise RuntimeError(
                 f"evaluation=True: no training copy of clock={self.clock!r} in this process to follow; make the "
@@ -77,7 +97,7 @@ class ScheduledWrapper(gym.Wrapper):
 
     def _phase_info(self, info: dict[str, Any]) -> dict[str, Any]:
         info["phase"] = self.phase
-        info["env_step"] = self.steps if not self.evaluation else self.training_steps()
+        info["env_step"] = self.training_steps()
         return info
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
@@ -87,7 +107,7 @@ class ScheduledWrapper(gym.Wrapper):
         return observation, self._phase_info(dict(info))
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        if not self.evaluation:
+        if not self.following:
             phase = self.schedule.phase(self.steps)
             if phase != self.phase:
                 self._enter_phase(phase)  # before the step: the step is the new phase's first
@@ -126,7 +146,7 @@ class RewardScaleSchedule(ScheduledWrapper):
         super().__init__(env, PhaseSchedule(phase_steps, tuple(scales), "scales"), evaluation, clock)
 
     def _reward(self, reward: float, info: dict[str, Any]) -> float:
-        scale = 1.0 if self.evaluation else self.schedule.values[self.phase]
+        scale = 1.0 if self.following else self.schedule.values[self.phase]
         info["reward_scale"] = scale
         info["original_reward"] = reward
         return reward * scale

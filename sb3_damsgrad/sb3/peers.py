@@ -247,8 +247,25 @@ class PhaseLogCallback(_PhaseWatcher):
     """Log ``nonstationary/phase`` at each step's dump and ``nonstationary/ep_original_return``: the
     mean return, in the task's own units, of the episodes that ended since the last dump.
 
+    When training starts it claims the agent's copies of a task of :mod:`sb3_damsgrad.envs` as the
+    training ones (the other copies of the task in the process, such as an ``EvalCallback``'s, then
+    follow their phase and score in the task's units), and refuses a run too short for its
+    schedule (:meth:`~sb3_damsgrad.envs.PhaseSchedule.check_fits`) before any update.
+
     :param verbose: 1 prints each switch
     """
+
+    def _on_training_start(self) -> None:
+        env = self.training_env
+        try:
+            schedules = env.get_attr("schedule")
+        except AttributeError:  # not a scheduled task: nothing to claim or check
+            return
+        remaining = int(self.locals.get("total_timesteps", 0)) - self.num_timesteps
+        # a copy made after this (a continued run's) counts from its own 0
+        steps = min(env.get_attr("steps"))
+        schedules[0].check_fits(remaining + steps * env.num_envs, env.num_envs)
+        env.env_method("claim_training")
 
     def _on_step(self) -> bool:
         super()._on_step()

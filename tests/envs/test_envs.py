@@ -170,3 +170,20 @@ def test_schedule_that_does_not_fit_the_run_is_refused() -> None:
     schedule.check_fits(400_000, n_envs=8)
     with pytest.raises(ValueError, match=r"phase_steps=12500 does not fit a run of 300000 steps: .* need 400000"):
         schedule.check_fits(300_000, n_envs=8)
+
+
+def test_copies_not_claimed_for_training_follow_the_claimed_ones() -> None:
+    clock = "test-claim-clock"
+    train = gym.make(SCALE_ID, phase_steps=3, clock=clock)
+    other = gym.make(SCALE_ID, phase_steps=3, clock=clock)  # e.g. an EvalCallback's, made from the same id
+    run(other, 2)  # before any claim, every copy counts its own steps
+    assert other.get_wrapper_attr("steps") == 2
+    train.get_wrapper_attr("claim_training")()
+    run(train, 7)
+    _, info = other.reset(seed=0)
+    assert info["phase"] == 2 and info["env_step"] == 7
+    _, reward, _, _, info = other.step(other.action_space.sample())
+    assert info["reward_scale"] == 1.0 and reward == info["original_reward"] and other.get_wrapper_attr("steps") == 2
+    evaluation = gym.make(SCALE_ID, phase_steps=3, clock=clock, evaluation=True)
+    with pytest.raises(RuntimeError, match="cannot be claimed for training"):
+        evaluation.get_wrapper_attr("claim_training")()

@@ -232,3 +232,24 @@ def test_phase_log_records_phase_and_original_returns(tmp_path: Path) -> None:
     # the second (phase 1, x10): the agent saw ten times its original return
     second = 2 * table["rollout/ep_rew_mean"].iloc[1] - table["rollout/ep_rew_mean"].iloc[0]
     assert second == pytest.approx(10 * table["nonstationary/ep_original_return"].iloc[1], rel=1e-4)
+
+
+def test_phase_log_claims_the_training_copies_for_an_eval_callback(tmp_path: Path) -> None:
+    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.monitor import Monitor
+
+    train_env = RewardScaleSchedule(gym.make("Pendulum-v1"), 100, (1.0, 10.0), clock="test-eval-claim")
+    eval_env = Monitor(RewardScaleSchedule(gym.make("Pendulum-v1"), 100, (1.0, 10.0), clock="test-eval-claim"))
+    model = PPO("MlpPolicy", train_env, **PPO_KWARGS)
+    evaluations = EvalCallback(eval_env, n_eval_episodes=1, eval_freq=256, log_path=str(tmp_path), verbose=0)
+    model.learn(256, callback=CallbackList([PhaseLogCallback(), evaluations]))
+    # the evaluation ran in phase 1 (x10) but scored the task in its own units: a pendulum's return is in [-3000, 0]
+    assert eval_env.get_wrapper_attr("phase") == 1 and eval_env.get_wrapper_attr("steps") == 0
+    assert -2000 < evaluations.last_mean_reward < 0
+
+
+def test_phase_log_refuses_a_run_too_short_for_the_schedule() -> None:
+    model = PPO("MlpPolicy", scheduled_pendulum(100), **PPO_KWARGS)
+    with pytest.raises(ValueError, match=r"phase_steps=100 does not fit a run of 150 steps: 2 phases .* need 200"):
+        model.learn(150, callback=PhaseLogCallback())
+    assert len(model.policy.optimizer.state) == 0  # no update
