@@ -329,8 +329,9 @@ class DAmsGrad(Optimizer):
     @staticmethod
     def _cache_key(group: dict[str, Any], params: list[Tensor]) -> tuple[Any, ...]:
         # k_dof too: the buckets are built (and the fused path checked) for a finite or an infinite one,
-        # and whether k_dof * numel fits the dtype is checked where they are built
-        return (group["foreach"], group["fused"], group["compiled"], group["k_dof"], *(id(p) for p in params))
+        # and whether k_dof * numel fits the dtype is checked where they are built; the strides: a parameter
+        # laid out anew (channels_last) needs its moments laid out as it is, for the fused kernel
+        return (group["foreach"], group["fused"], group["compiled"], group["k_dof"], *((id(p), p.stride()) for p in params))
 
     def _cached_buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[_Bucket] | None:
         """The group's buckets of the previous step, if they still serve these parameters and state."""
