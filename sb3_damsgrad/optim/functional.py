@@ -293,12 +293,16 @@ def _multi_tensor_damsgrad(
     torch._foreach_addcdiv_(params, exp_avgs, denom, step_sizes)
 
 
+# torch.compile(optimizer.step) runs it eagerly, as the foreach path: traced, a tensor lr takes the kernel's
+# tensor_lr overload, which has no fake kernel for inductor
+@torch._disable_dynamo
 def _fused_damsgrad(
     params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
     max_exp_avg_sqs: list[Tensor], state_steps: list[Tensor], t_weights: list[Tensor],
     *, lr: float, beta1: float, beta2: float, beta3: float, eps: float, weight_decay: float, k_dof: float,
     compiled: bool = False, workspace: Workspace | None = None, replacement_counters: list[Tensor] | None = None,
 ) -> None:  # fmt: skip
+    lr = lr.item() if isinstance(lr, Tensor) else lr
     if workspace is None:
         workspace = damsgrad_workspace(params, exp_avgs, exp_avg_sqs, state_steps, k_dof=k_dof, fused=True)
     host_steps = cast(list[float], workspace.host_steps)

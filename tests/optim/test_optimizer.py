@@ -919,8 +919,8 @@ def test_adam_presets_take_list_betas(name: str) -> None:
 def test_a_compiled_step_matches_the_eager_one(path: str, k_dof: float, tensor_lr: bool) -> None:
     """``torch.compile(optimizer.step)`` runs (the eager backend: dynamo's tracing, where a step count
     is a tensor, without a C++ compile). The loop traced takes its bias corrections from the float32
-    step tensors, as torch's compiled Adam does: float32 precision in float64. The foreach path runs
-    untraced and the fused path is one kernel call either way: to the bit."""
+    step tensors, as torch's compiled Adam does: float32 precision in float64. The foreach and fused
+    paths run untraced: to the bit."""
     runs = []
     for compiled in (False, True):
         torch.manual_seed(0)
@@ -1346,9 +1346,8 @@ def test_gradients_that_require_grad_compile_no_second_graph(monkeypatch: pytest
 
 @pytest.mark.parametrize("path", ["foreach", "fused"])
 def test_a_compiled_step_with_the_compiled_reduction_matches_the_eager_one(path: str, compiled_calls: list[int]) -> None:
-    """``torch.compile(optimizer.step)`` over ``compiled=True``: the foreach path runs untraced and calls
-    the reduction's own compiled function; the fused path is traced, and dynamo inlines the reduction
-    into the step's graph. Either way the results stay those of the eager step, to the bit."""
+    """``torch.compile(optimizer.step)`` over ``compiled=True``: the foreach and fused paths run untraced
+    and call the reduction's own compiled function; the results stay those of the eager step, to the bit."""
     shapes = [(300, 250), (7,)]
     runs = []
     for wrap in (False, True):
