@@ -10,7 +10,7 @@ replaced again after about ``ln(v_max / v) / (1 - beta3)`` steps. ``beta3 <= bet
 (always replaced)::
 
     python -m sb3_damsgrad nonstationary --output-dir docs/results/nonstationary
-    python -m sb3_damsgrad nonstationary --variants amsgrad d-amsgrad --beta3 0.9995 0.9999 --seeds 0 1
+    python -m sb3_damsgrad nonstationary --variants amsgrad d-amsgrad --beta3 0.9995 0.9999 --seeds 2
 
 writes ``curves.csv`` (per logging window: loss, loss / scale^2, replacement rate), ``summary.csv``,
 ``nonstationary.png`` and ``nonstationary.md`` (loss and replacement rate per phase and variant,
@@ -34,7 +34,11 @@ from matplotlib.transforms import blended_transform_factory
 from torch import nn
 from tqdm.auto import tqdm
 
-from sb3_damsgrad.experiments.common.arguments import non_negative_int, positive_int
+from sb3_damsgrad.experiments.common.arguments import positive_int
+from sb3_damsgrad.experiments.common.networks import make_network
+from sb3_damsgrad.experiments.common.output import add_output_options, resolve_output_dir
+from sb3_damsgrad.experiments.common.seeds import add_seed_options, check_seeds, seeds_from_args, stream_seeds
+from sb3_damsgrad.experiments.common.tables import markdown_table
 from sb3_damsgrad.experiments.common.variants import (
     Variant,
     add_variant_options,
@@ -43,19 +47,16 @@ from sb3_damsgrad.experiments.common.variants import (
     parse_variant,
     timescale,
 )
-from sb3_damsgrad.experiments.rastrigin import markdown_table
 from sb3_damsgrad.optim.damsgrad import validate_learning
 from sb3_damsgrad.optim.presets import PRESETS
 
 __all__ = [
+    "RESULTS",
     "Config",
     "RandomFunction",
     "add_arguments",
-    "check_seeds",
     "main",
-    "make_network",
     "run",
-    "stream_seeds",
     "summarize",
     "train",
 ]
@@ -66,6 +67,8 @@ SCALES = (1.0, 10.0, 0.1, 1.0)
 #: on a timescale of 1e5 updates, far beyond a minute-long run; 1 / (1 - 0.9992) = 1250 updates, still
 #: slower than beta2's 1000, lets v_max follow the drop within the default schedule
 EXTRA_BETA3 = (0.9992,)
+#: the files whose presence makes a folder one of results
+RESULTS = ("nonstationary.md", "curves.csv", "summary.csv")
 
 
 @dataclass(frozen=True)
@@ -137,23 +140,6 @@ class RandomFunction(nn.Module):
         :param x: inputs, shape ``(batch, input_dim)``
         """
         return torch.sin(x @ self.frequencies + self.phases) @ self.weights
-
-
-def make_network(input_dim: int, hidden: int = 100, layers: int = 5, output_dim: int = 1) -> nn.Sequential:
-    """The paper's network: ``layers`` hidden layers of ``hidden`` units, each Linear, LayerNorm, SiLU (Swish).
-
-    :param input_dim: input dimension
-    :param hidden: units per hidden layer
-    :param layers: number of hidden layers
-    :param output_dim: output dimension
-    """
-    modules: list[nn.Module] = []
-    width = input_dim
-    for _ in range(layers):
-        modules += [nn.Linear(width, hidden), nn.LayerNorm(hidden), nn.SiLU()]
-        width = hidden
-    modules.append(nn.Linear(width, output_dim))
-    return nn.Sequential(*modules)
 
 
 def train(
@@ -432,33 +418,6 @@ def plot_curves(curves: pd.DataFrame, variants: Sequence[Variant], config: Confi
     figure.savefig(path, dpi=110)
 
 
-def stream_seeds(seed: int) -> tuple[int, int]:
-    """The seeds of a run's two random streams, spawned from ``seed``: the model's and the data's.
-
-    Seeding a model's initialization and its batch generator with ``seed`` itself would make both draw
-    the same Mersenne Twister sequence, so that the first batch is a function of the initial weights.
-
-    :param seed: the run's seed
-    :return: ``(model_seed, data_seed)``, for ``torch.manual_seed`` and a ``torch.Generator``
-    """
-    model, data = np.random.SeedSequence(seed).spawn(2)
-    return int(model.generate_state(1, np.uint64)[0]), int(data.generate_state(1, np.uint64)[0])
-
-
-def check_seeds(seeds: Sequence[int]) -> None:
-    """Raise a ``ValueError`` if a seed is negative (numpy's seed sequences take none) or repeats (its
-    runs would be the same run, counted twice).
-
-    :param seeds: the seeds of an experiment
-    """
-    negative = [seed for seed in seeds if seed < 0]
-    if negative:
-        raise ValueError(f"seeds={list(seeds)} has negative {negative}: seeds must be >= 0")
-    repeated = sorted({seed for seed in seeds if list(seeds).count(seed) > 1})
-    if repeated:
-        raise ValueError(f"seeds={list(seeds)} repeat {repeated}: each seed is one run per variant")
-
-
 def run(
     output_dir: str | Path,
     variants: Sequence[Variant | str] = tuple(PRESETS),
@@ -504,9 +463,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     :param parser: the subcommand's parser
     """
     defaults = Config()
-    parser.add_argument("--output-dir", type=Path, default=Path("docs/results/nonstationary"), help="folder for the outputs")
+    add_output_options(parser, "nonstationary")
     add_variant_options(parser, list(PRESETS), EXTRA_BETA3, swept="d-AmsGrad and td-AmsGrad variants")
-    parser.add_argument("--seeds", nargs="+", type=non_negative_int, default=[0, 1, 2], help="one run per seed and variant")
+    add_seed_options(parser, default=3)
     parser.add_argument("--steps", type=int, default=defaults.steps_per_phase, help="optimizer updates per phase")
     parser.add_argument("--scales", nargs="+", type=float, default=list(defaults.scales), help="target scale of each phase")
     parser.add_argument("--lr", type=float, default=defaults.lr, help="learning rate")
@@ -542,7 +501,8 @@ def main(args: argparse.Namespace) -> int:
             layers=args.layers,
             log_every=args.log_every,
         )
-        check_seeds(args.seeds)
+        seeds = seeds_from_args(args)
+        output_dir = resolve_output_dir(args, "nonstationary", RESULTS)
     except ValueError as error:
         print(f"sb3-damsgrad nonstationary: error: {error}", file=sys.stderr)
         return 2
@@ -553,9 +513,9 @@ def main(args: argparse.Namespace) -> int:
     threads = torch.get_num_threads()
     torch.set_num_threads(args.threads)
     try:
-        summary = run(args.output_dir, variants, args.seeds, config, progress=not args.no_progress)
+        summary = run(output_dir, variants, seeds, config, progress=not args.no_progress)
     finally:
         torch.set_num_threads(threads)
-    print(report(variants, args.seeds, config, summary))
-    print(f"wrote {args.output_dir}/curves.csv, summary.csv, nonstationary.png, nonstationary.md")
+    print(report(variants, seeds, config, summary))
+    print(f"wrote {output_dir}/curves.csv, summary.csv, nonstationary.png, nonstationary.md")
     return 0

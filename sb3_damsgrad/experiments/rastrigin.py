@@ -37,6 +37,8 @@ from matplotlib.patches import Rectangle
 from tqdm.auto import tqdm
 
 from sb3_damsgrad.experiments.common.arguments import non_negative_int, positive_int
+from sb3_damsgrad.experiments.common.output import add_output_options, resolve_output_dir
+from sb3_damsgrad.experiments.common.tables import markdown_table
 from sb3_damsgrad.experiments.common.variants import display_name
 from sb3_damsgrad.optim.presets import PRESETS, preset, preset_hyperparameters
 
@@ -44,9 +46,7 @@ __all__ = [
     "START",
     "TunedVariant",
     "add_arguments",
-    "display_name",
     "main",
-    "markdown_table",
     "optimize",
     "rastrigin",
     "rastrigin_grad",
@@ -61,24 +61,8 @@ LR_RANGE = (1e-3, 10.0)
 K_DOF_RANGE = (0.1, 100.0)
 #: a run counts as having reached the global minimum when it ends this close to (0, 0)
 REACHED = 1e-3
-
-
-def markdown_table(frame: pd.DataFrame, float_format: str = "{:.4g}") -> str:
-    """A GitHub-flavoured markdown table of a data frame (pandas' own needs ``tabulate``).
-
-    :param frame: the table; its index is not written
-    :param float_format: format of float cells
-    """
-
-    def cell(value: object) -> str:
-        if isinstance(value, float):
-            return float_format.format(value)
-        return str(value)
-
-    header = "| " + " | ".join(str(c) for c in frame.columns) + " |"
-    rule = "|" + "|".join("---" for _ in frame.columns) + "|"
-    rows = ["| " + " | ".join(cell(v) for v in row) + " |" for row in frame.itertuples(index=False)]
-    return "\n".join([header, rule, *rows]) + "\n"
+#: the files whose presence makes a folder one of results
+RESULTS = ("rastrigin.md", "rastrigin.csv", "rastrigin.png")
 
 
 def rastrigin(x: torch.Tensor) -> torch.Tensor:
@@ -398,7 +382,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     :param parser: the subcommand's parser
     """
-    parser.add_argument("--output-dir", type=Path, default=Path("docs/results/rastrigin"), help="folder for the outputs")
+    add_output_options(parser, "rastrigin")
     parser.add_argument("--variants", nargs="+", choices=list(PRESETS), default=list(PRESETS), metavar="NAME", help="presets")
     parser.add_argument("--trials", type=positive_int, default=60, help="Optuna trials per variant")
     parser.add_argument("--steps", type=positive_int, default=3000, help="optimizer steps per trial")
@@ -425,9 +409,14 @@ def main(args: argparse.Namespace) -> int:
                 f"sb3-damsgrad rastrigin: error: {option} {low:g} {high:g} must satisfy 0 < LOW <= HIGH < inf", file=sys.stderr
             )
             return 2
+    try:
+        output_dir = resolve_output_dir(args, "rastrigin", RESULTS)
+    except ValueError as error:
+        print(f"sb3-damsgrad rastrigin: error: {error}", file=sys.stderr)
+        return 2
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     table = run(
-        args.output_dir,
+        output_dir,
         variants=args.variants,
         n_trials=args.trials,
         steps=args.steps,
@@ -444,6 +433,6 @@ def main(args: argparse.Namespace) -> int:
             f"(closest {row.closest_distance:.2g} at step {row.closest_step})"
         )
     print()
-    print((Path(args.output_dir) / "rastrigin.md").read_text())
-    print(f"wrote {args.output_dir}/rastrigin.png, rastrigin.csv, rastrigin.md")
+    print((output_dir / "rastrigin.md").read_text())
+    print(f"wrote {output_dir}/rastrigin.png, rastrigin.csv, rastrigin.md")
     return 0

@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from sb3_damsgrad.experiments.cli import main
+from sb3_damsgrad.experiments.common.seeds import stream_seeds
 from sb3_damsgrad.experiments.common.variants import display_name, parse_variant
 from sb3_damsgrad.experiments.latent import (
     GAITS,
@@ -31,7 +32,6 @@ from sb3_damsgrad.experiments.latent import (
     train,
     windows,
 )
-from sb3_damsgrad.experiments.nonstationary import stream_seeds
 
 UPDATES = 120
 TINY = [
@@ -39,7 +39,7 @@ TINY = [
     "--variants", "t-adam", "t-amsgrad", "td-amsgrad",
     "--beta3", "0.995",
     "--betas", "0.9", "0.99",
-    "--seeds", "0", "1",
+    "--seeds", "2",
     "--updates", str(UPDATES),
     "--eval-every", "60",
     "--log-every", "20",
@@ -104,7 +104,7 @@ def test_replacement_rates_follow_beta3(tiny_run: Path) -> None:
 
 
 def test_without_the_proposal_no_comparison(tmp_path: Path) -> None:
-    args = [*TINY, "--variants", "t-adam", "t-amsgrad", "--beta3", "--seeds", "0", "--updates", "20", "--eval-every", "20"]
+    args = [*TINY, "--variants", "t-adam", "t-amsgrad", "--beta3", "--seeds", "1", "--updates", "20", "--eval-every", "20"]
     assert main([*args, "--output-dir", str(tmp_path)]) == 0
     improvement = pd.read_csv(tmp_path / "probability_of_improvement.csv")
     assert improvement.empty and "probability" in improvement.columns
@@ -116,18 +116,17 @@ def test_report_only_rewrites_the_report_from_the_saved_runs(
 ) -> None:
     output = tmp_path / "again"
     output.mkdir()
-    for name in ("runs.csv", "curves.csv"):
+    for name in ("runs.csv", "curves.csv", "config.json"):
         (output / name).write_bytes((tiny_run / name).read_bytes())
     assert main([*TINY, "--output-dir", str(output), "--report-only"]) == 0
     for name in ("summary.csv", "probability_of_improvement.csv"):
         assert (output / name).read_text() == (tiny_run / name).read_text(), name
     assert "Paired by seed" in (output / "latent.md").read_text()
-    assert main([*TINY, "--seeds", "0", "--output-dir", str(output), "--report-only"]) == 2
+    assert main([*TINY, "--seeds", "1", "--output-dir", str(output), "--report-only"]) == 2
     assert "other runs" in capsys.readouterr().err
     # the report states the settings: runs trained with others are refused, not described with these
     assert main([*TINY, "--updates", "5000", "--output-dir", str(output), "--report-only"]) == 2
-    assert "were trained with updates=120, not 5000" in capsys.readouterr().err  # without config.json: from runs.csv
-    (output / "config.json").write_bytes((tiny_run / "config.json").read_bytes())
+    assert "were trained with updates=120, not 5000" in capsys.readouterr().err
     assert main([*TINY, "--lr", "0.1", "--output-dir", str(output), "--report-only"]) == 2
     assert "were trained with lr=0.0003, not 0.1" in capsys.readouterr().err
     assert main([*TINY, "--output-dir", str(output), "--report-only"]) == 0
@@ -264,10 +263,12 @@ def test_eval_every_must_be_a_multiple_of_log_every(tmp_path: Path, capsys: pyte
     assert not (tmp_path / "out").exists()  # refused before any run trained
 
 
-def test_repeated_seeds_are_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main([*TINY, "--seeds", "0", "0", "1", "--output-dir", str(tmp_path / "out")]) == 2
-    assert "seeds" in capsys.readouterr().err
-    assert not (tmp_path / "out").exists()  # refused before any run trained
+def test_repeated_seeds_are_refused_before_any_run(tmp_path: Path) -> None:
+    from sb3_damsgrad.experiments.latent import run
+
+    with pytest.raises(ValueError, match="repeat"):
+        run(tmp_path / "out", ["t-adam"], [0, 0, 1], TINY_CONFIG)
+    assert not (tmp_path / "out").exists()
 
 
 def test_parallel_runs_equal_serial_runs() -> None:

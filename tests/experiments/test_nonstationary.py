@@ -13,8 +13,10 @@ import torch
 
 from sb3_damsgrad.experiments import nonstationary
 from sb3_damsgrad.experiments.cli import main
+from sb3_damsgrad.experiments.common.networks import make_network
+from sb3_damsgrad.experiments.common.seeds import check_seeds, stream_seeds
 from sb3_damsgrad.experiments.common.variants import Variant, expand_variants, parse_variant
-from sb3_damsgrad.experiments.nonstationary import Config, RandomFunction, check_seeds, make_network, stream_seeds
+from sb3_damsgrad.experiments.nonstationary import Config, RandomFunction
 
 STEPS_PER_PHASE = 400
 SCALES = (1.0, 10.0, 0.1, 1.0)
@@ -26,7 +28,7 @@ TINY = [
     "--variants", "amsgrad",
     "--beta3", "0.995",
     "--betas", "0.9", "0.99",
-    "--seeds", "0",
+    "--seeds", "1",
     "--steps", str(STEPS_PER_PHASE),
     "--scales", *(f"{s:g}" for s in SCALES),
     "--log-every", str(LOG_EVERY),
@@ -140,11 +142,10 @@ def test_out_of_range_beta3_is_a_usage_error(option: list[str], tmp_path: Path, 
     assert not (tmp_path / "out").exists()  # refused before any run trained
 
 
-def test_repeated_seeds_are_a_usage_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    args = [*TINY, "--seeds", "0", "1", "0", "--steps", "10", "--log-every", "10", "--output-dir", str(tmp_path / "out")]
-    assert main(args) == 2
-    assert "seeds" in capsys.readouterr().err
-    assert not (tmp_path / "out").exists()  # refused before any run trained
+def test_repeated_seeds_are_refused_before_any_run(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="repeat"):
+        nonstationary.run(tmp_path / "out", ["adam"], [0, 1, 0], Config(steps_per_phase=10, log_every=10))
+    assert not (tmp_path / "out").exists()
 
 
 def test_variant_hyperparameters() -> None:
@@ -206,7 +207,11 @@ def test_learning_settings_damsgrad_refuses_are_usage_errors(
 
 @pytest.mark.parametrize(
     ("option", "message"),
-    [(["--seeds", "-1"], "argument --seeds: -1 must be >= 0"), (["--threads", "0"], "argument --threads: 0 must be >= 1")],
+    [
+        (["--seeds", "0"], "argument --seeds: 0 must be >= 1"),
+        (["--first-seed", "-1"], "argument --first-seed: -1 must be >= 0"),
+        (["--threads", "0"], "argument --threads: 0 must be >= 1"),
+    ],
 )
 def test_negative_seeds_and_no_threads_are_usage_errors(
     option: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
@@ -259,6 +264,7 @@ def test_the_runs_betas_decide_an_adam_presets_own_beta3(module: str, monkeypatc
     import importlib
 
     experiment = importlib.import_module(f"sb3_damsgrad.experiments.{module}")
+    experiment = getattr(experiment, "cli", experiment)  # the module whose main calls run
     seen: list[str] = []
 
     def run(output_dir: Path, variants: list, *args: object, **kwargs: object) -> None:

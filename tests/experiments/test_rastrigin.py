@@ -12,11 +12,11 @@ import torch
 from sb3_damsgrad import PRESETS
 from sb3_damsgrad.experiments import rastrigin as rastrigin_module
 from sb3_damsgrad.experiments.cli import main
+from sb3_damsgrad.experiments.common.tables import markdown_table
+from sb3_damsgrad.experiments.common.variants import display_name
 from sb3_damsgrad.experiments.rastrigin import (
     START,
     TunedVariant,
-    display_name,
-    markdown_table,
     optimize,
     rastrigin,
     rastrigin_grad,

@@ -15,7 +15,8 @@ import pytest
 
 from sb3_damsgrad.experiments.cli import main
 from sb3_damsgrad.experiments.common.variants import Variant, expand_variants, parse_variant
-from sb3_damsgrad.experiments.rl import improvement_table
+from sb3_damsgrad.experiments.rl import grid, results
+from sb3_damsgrad.experiments.rl.results import improvement_table
 
 TINY = ["--algos", "td3", "--envs", "InvertedPendulumBulletEnv-v0", "--seeds", "1", "--steps", "200",
         "--eval-freq", "100", "--eval-episodes", "1", "--hyperparams", "learning_starts:100", "--log-freq", "50",
@@ -67,7 +68,8 @@ def test_rl_runs_reports_and_resumes(tmp_path: Path) -> None:
 
     run_json = next(out.glob("runs/**/run.json"))
     before = run_json.stat().st_mtime_ns
-    assert main(["rl", *args]) == 0  # finished runs are skipped
+    assert main(["rl", *args]) == 2  # a folder of results is written over only when told
+    assert main(["rl", *args, "--overwrite"]) == 0  # finished runs are skipped
     assert run_json.stat().st_mtime_ns == before
     info = json.loads(run_json.read_text())
     assert "-m rl_zoo3.train" in info["command"] and info["wall_time_s"] > 0
@@ -106,12 +108,12 @@ def test_rl_refuses_to_resume_with_other_settings(
     changed[changed.index(option) + 1] = value
     run_json = next(out.glob("runs/**/run.json"))
     before = run_json.stat().st_mtime_ns
-    assert main(["rl", *changed]) == 2
+    assert main(["rl", *changed, "--overwrite"]) == 2
     assert message in capsys.readouterr().err and run_json.stat().st_mtime_ns == before
 
 
 def test_a_finished_run_with_a_spaced_override_is_resumed(tmp_path: Path) -> None:
-    from sb3_damsgrad.experiments.rl import Run, RunConfig, check_resumable, command, recorded_settings
+    from sb3_damsgrad.experiments.rl.grid import Run, RunConfig, check_resumable, command, recorded_settings
 
     config = RunConfig(tmp_path, steps=200, eval_freq=100, overrides=("train_freq:(1, 'episode')", "gamma:0.9"))
     run = Run("td3", "InvertedPendulumBulletEnv-v0", parse_variant("td-amsgrad"), 0)
@@ -134,7 +136,7 @@ def test_rl_on_a_local_dask_cluster(tmp_path: Path) -> None:
 def test_bootstrap_cis_are_reproducible_and_leave_numpy_alone() -> None:
     import numpy as np
 
-    from sb3_damsgrad.experiments.rl import improvements, interval_estimates
+    from sb3_damsgrad.experiments.common.stats import improvements, interval_estimates
 
     rng = np.random.default_rng(0)
     scores = {name: rng.normal(loc, 10.0, size=(5, 1)) for name, loc in (("a", 100.0), ("b", 110.0), ("c", 90.0))}
@@ -215,7 +217,7 @@ def test_paired_differences_pair_runs_by_seed_not_by_position() -> None:
 
 
 def test_replacement_rates_average_every_seed_where_their_records_do_not_line_up() -> None:
-    from sb3_damsgrad.experiments.rl import mean_over_seeds
+    from sb3_damsgrad.experiments.rl.results import mean_over_seeds
 
     # off-policy agents dump at episode ends, which differ from seed to seed
     rows = [(0, 100, 0.5), (0, 213, 0.3), (0, 336, 0.1), (1, 116, 0.9), (1, 218, 0.7), (1, 317, 0.5)]
@@ -231,12 +233,11 @@ def test_replacement_rates_average_every_seed_where_their_records_do_not_line_up
 
 
 def test_a_failed_run_stops_the_grid_before_the_queued_runs_train(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    from sb3_damsgrad.experiments import rl
 
     started = []
     beside = threading.Event()  # set when run 1 has started: with two workers, run 0 fails only then
 
-    def execute(run: rl.Run, config: rl.RunConfig, path: Path) -> dict[str, object]:
+    def execute(run: grid.Run, config: grid.RunConfig, path: Path) -> dict[str, object]:
         started.append(run.seed)
         if run.seed == 1:
             beside.set()
@@ -249,21 +250,21 @@ def test_a_failed_run_stops_the_grid_before_the_queued_runs_train(monkeypatch: p
         time.sleep(0.5)
         return dict(seed=run.seed)
 
-    monkeypatch.setattr(rl, "execute", execute)
-    runs = rl.plan(["td3"], ["InvertedPendulumBulletEnv-v0"], [parse_variant("td-amsgrad")], [0, 1, 2, 3, 4])
-    config = rl.RunConfig(tmp_path, steps=200, eval_freq=100)
+    monkeypatch.setattr(grid, "execute", execute)
+    runs = grid.plan(["td3"], ["InvertedPendulumBulletEnv-v0"], [parse_variant("td-amsgrad")], [0, 1, 2, 3, 4])
+    config = grid.RunConfig(tmp_path, steps=200, eval_freq=100)
     for jobs, expected in ((1, [0]), (2, [0, 1])):  # with two workers, run 1 began beside run 0
         started.clear()
         beside.clear()
         with pytest.raises(RuntimeError, match="run 0 failed"):
-            list(rl._local_backend([(run, tmp_path / "td3.yml") for run in runs], config, jobs=jobs))
+            list(grid._local_backend([(run, tmp_path / "td3.yml") for run in runs], config, jobs=jobs))
         assert sorted(started) == expected
 
 
 def test_report_statistics_on_hand_made_scores() -> None:
     """Final scores, means, IQMs, P(improvement) and the paired differences against values worked
     out by hand, on runs that miss different seeds, a tie, and rows in no particular order."""
-    from sb3_damsgrad.experiments.rl import final_scores, score_table
+    from sb3_damsgrad.experiments.rl.results import final_scores, score_table
 
     td = {0: 100.0, 1: 250.0, 2: 40.0, 3: 90.0, 4: 300.0}
     adam = {0: 100.0, 2: 60.0, 3: 80.0, 4: 200.0, 5: 20.0}  # lacks seed 1, has seed 5
@@ -284,7 +285,7 @@ def test_report_statistics_on_hand_made_scores() -> None:
     # each CI is its own aggregate's stratified bootstrap, as rliable gives it for these scores
     from rliable import metrics
 
-    from sb3_damsgrad.experiments.rl import interval_estimates
+    from sb3_damsgrad.experiments.common.stats import interval_estimates
 
     by_variant = {v: g["return"].to_numpy()[:, None] for v, g in finals.groupby("variant")}
     for name, aggregate in (("mean", metrics.aggregate_mean), ("iqm", metrics.aggregate_iqm)):
@@ -311,10 +312,8 @@ def test_rates_dumped_twice_at_one_step_keep_the_later_record(tmp_path: Path) ->
     last training is in it alone)."""
     from torch.utils.tensorboard import SummaryWriter
 
-    from sb3_damsgrad.experiments import rl
-
-    run = rl.Run("sac", "InvertedPendulumBulletEnv-v0", parse_variant("td-amsgrad"), 0)
-    config = rl.RunConfig(tmp_path, steps=320, eval_freq=64)
+    run = grid.Run("sac", "InvertedPendulumBulletEnv-v0", parse_variant("td-amsgrad"), 0)
+    config = grid.RunConfig(tmp_path, steps=320, eval_freq=64)
     folder = run.folder(config)
     writer = SummaryWriter(str(folder / "tb" / "SAC_1"))
     # rates exact in float32; the last two written out of wall-time order
@@ -323,7 +322,7 @@ def test_rates_dumped_twice_at_one_step_keep_the_later_record(tmp_path: Path) ->
     writer.add_scalar("damsgrad/critic/qf0.weight_replacement_rate", 0.1, 128, walltime=1000.0)  # per layer: left out
     writer.close()
     (folder / "run.json").write_text("{}")
-    rates = rl.load_replacement_rates(config, [run])
+    rates = results.load_replacement_rates(config, [run])
     assert rates[["optimizer", "timesteps", "rate"]].values.tolist() == [
         ["critic", 128, 0.5],
         ["critic", 192, 0.25],
@@ -333,7 +332,6 @@ def test_rates_dumped_twice_at_one_step_keep_the_later_record(tmp_path: Path) ->
 
 def test_a_run_with_a_nan_return_is_left_out_by_name() -> None:
     """A NaN blanked its variant's statistics and dropped its evaluation from every variant's curve."""
-    from sb3_damsgrad.experiments import rl
 
     rows = [
         ("sac", "Env-v0", v, s, t, float(s + t / 1000))
@@ -350,14 +348,14 @@ def test_a_run_with_a_nan_return_is_left_out_by_name() -> None:
         columns=["algo", "env", "variant", "seed", "optimizer", "timesteps", "rate"],
     )
     with pytest.warns(UserWarning, match="sac Env-v0 td-amsgrad seed 2"):
-        kept, kept_rates, names = rl._without_nan_runs(curves, rates)
+        kept, kept_rates, names = results._without_nan_runs(curves, rates)
     assert names == "sac Env-v0 td-amsgrad seed 2" and len(kept) == len(curves) - 2
     # the replacement-rate panel leaves the run out too, as the report says
     assert len(kept_rates) == len(rates) - 1 and list(kept_rates.columns) == list(rates.columns)
     assert not ((kept_rates["variant"] == "td-amsgrad") & (kept_rates["seed"] == 2)).any()
-    frames, matrices = rl._score_matrix(kept)
+    frames, matrices = results._score_matrix(kept)
     assert list(frames) == [1000, 2000] and matrices["td-amsgrad"].shape == (2, 2) and matrices["t-adam"].shape == (3, 2)
-    assert rl._without_nan_runs(kept, kept_rates)[2] == ""
+    assert results._without_nan_runs(kept, kept_rates)[2] == ""
 
 
 def test_runs_skipped_after_a_failure_are_not_handed_on(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
@@ -365,21 +363,19 @@ def test_runs_skipped_after_a_failure_are_not_handed_on(monkeypatch: pytest.Monk
     (``run_all`` reads each result's keys, and would hide the run's own error behind a TypeError)."""
     import concurrent.futures
 
-    from sb3_damsgrad.experiments import rl
-
-    def execute(run: rl.Run, config: rl.RunConfig, path: Path) -> dict[str, object]:
+    def execute(run: grid.Run, config: grid.RunConfig, path: Path) -> dict[str, object]:
         if run.seed == 0:
             raise RuntimeError("run 0 failed")
         return dict(seed=run.seed)
 
-    monkeypatch.setattr(rl, "execute", execute)
+    monkeypatch.setattr(grid, "execute", execute)
     # every future done, then handed over last-submitted first: the skipped ones before the failure
-    monkeypatch.setattr(rl, "as_completed", lambda futures: (concurrent.futures.wait(futures), list(reversed(futures)))[1])
-    runs = rl.plan(["td3"], ["InvertedPendulumBulletEnv-v0"], [parse_variant("td-amsgrad")], [0, 1, 2, 3])
-    config = rl.RunConfig(tmp_path, steps=200, eval_freq=100)
+    monkeypatch.setattr(grid, "as_completed", lambda futures: (concurrent.futures.wait(futures), list(reversed(futures)))[1])
+    runs = grid.plan(["td3"], ["InvertedPendulumBulletEnv-v0"], [parse_variant("td-amsgrad")], [0, 1, 2, 3])
+    config = grid.RunConfig(tmp_path, steps=200, eval_freq=100)
     handed: list[object] = []
     with pytest.raises(RuntimeError, match="run 0 failed"):
-        handed.extend(rl._local_backend([(run, tmp_path / "td3.yml") for run in runs], config, jobs=1))
+        handed.extend(grid._local_backend([(run, tmp_path / "td3.yml") for run in runs], config, jobs=1))
     assert handed == []
 
 
@@ -387,10 +383,8 @@ def test_runs_skipped_after_a_failure_are_not_handed_on(monkeypatch: pytest.Monk
 def test_the_report_names_a_run_left_out_for_nan_returns(tmp_path: Path, with_nan: bool) -> None:
     import warnings
 
-    from sb3_damsgrad.experiments import rl
-
     variants = [parse_variant("td-amsgrad"), parse_variant("t-adam")]
-    runs = rl.plan(["sac"], ["Env-v0"], variants, [0, 1, 2])
+    runs = grid.plan(["sac"], ["Env-v0"], variants, [0, 1, 2])
     rows = [("sac", "Env-v0", v.name, s, t, float(s + t / 1000)) for v in variants for s in range(3) for t in (1000, 2000)]
     curves = pd.DataFrame(rows, columns=["algo", "env", "variant", "seed", "timesteps", "return"])
     if with_nan:  # both of the run's evaluations: it is named once
@@ -414,7 +408,9 @@ def test_the_report_names_a_run_left_out_for_nan_returns(tmp_path: Path, with_na
     ]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        text = rl.report(runs, rl.RunConfig(tmp_path, steps=2000, eval_freq=1000), infos, reps=50, results=(curves, rates))
+        text = results.report(
+            runs, grid.RunConfig(tmp_path, steps=2000, eval_freq=1000), infos, reps=50, results=(curves, rates)
+        )
     finals = pd.read_csv(tmp_path / "final_scores.csv")
     runs_counted = pd.read_csv(tmp_path / "scores.csv").set_index("variant")["runs"].to_dict()
     assert "total training wall time 0.1 min" in text  # six runs of 1 s
@@ -432,12 +428,10 @@ def test_report_only_rebuilds_a_grid_of_torch_adam_first(tmp_path: Path) -> None
     software and machine the runs recorded, not those of whoever writes it again."""
     import warnings
 
-    from sb3_damsgrad.experiments import rl
-
-    config = rl.RunConfig(tmp_path, steps=2000, eval_freq=1000)
+    config = grid.RunConfig(tmp_path, steps=2000, eval_freq=1000)
     for names in (["torch-adam"], ["torch-adam", "td-amsgrad"]):
         variants = [parse_variant(name) for name in names]
-        runs = rl.plan(["sac", "sac"], ["Env-v0"], variants, [0, 1])  # a repeated name is one run
+        runs = grid.plan(["sac", "sac"], ["Env-v0"], variants, [0, 1])  # a repeated name is one run
         assert len(runs) == 2 * len(variants)
         curves = pd.DataFrame(
             [("sac", "Env-v0", r.variant.name, r.seed, t, float(r.seed + t / 1000)) for r in runs for t in (1000, 2000)],
@@ -451,16 +445,16 @@ def test_report_only_rebuilds_a_grid_of_torch_adam_first(tmp_path: Path) -> None
         recorded = dict(wall_time_s=1.0, optimizer_updates=10, versions="torch 0.0", machine="a CPU")
         infos = [
             dict(algo="sac", env="Env-v0", seed=r.seed, variant=r.variant.name, beta3=r.variant.hyperparameters()[0],
-                 args=rl.command(r, config, tmp_path / "sac.yml"), **recorded)
+                 args=grid.command(r, config, tmp_path / "sac.yml"), **recorded)
             for r in runs
         ]  # fmt: skip
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            text = rl.report(runs, config, infos, reps=50, results=(curves, rates))
+            text = results.report(runs, config, infos, reps=50, results=(curves, rates))
             written = {name: (tmp_path / name).read_bytes() for name in ("runs.csv", "scores.csv", "report.md")}
-            saved = rl.saved_results(runs, config)
+            saved = results.saved_results(runs, config)
             pd.testing.assert_frame_equal(saved[1], curves, check_exact=True)
-            assert rl.report(runs, config, saved[0], reps=50, results=saved[1:]) == text
+            assert results.report(runs, config, saved[0], reps=50, results=saved[1:]) == text
         assert {name: (tmp_path / name).read_bytes() for name in written} == written
         assert "Versions: torch 0.0; a CPU.\n" in text
 
@@ -478,21 +472,19 @@ def test_the_dask_backend_without_dask_is_refused_before_any_file(
 
 
 def test_returns_are_the_mean_over_evaluation_episodes(tmp_path: Path) -> None:
-    from sb3_damsgrad.experiments import rl
 
-    config = rl.RunConfig(tmp_path, steps=2000, eval_freq=1000)
-    run = rl.plan(["sac"], ["Env-v0"], [parse_variant("td-amsgrad")], [0])[0]
+    config = grid.RunConfig(tmp_path, steps=2000, eval_freq=1000)
+    run = grid.plan(["sac"], ["Env-v0"], [parse_variant("td-amsgrad")], [0])[0]
     logs = run.folder(config) / "logs" / "sac" / "Env-v0_1"
     logs.mkdir(parents=True)
     (run.folder(config) / "run.json").write_text("{}")
     np.savez(logs / "evaluations.npz", timesteps=np.array([1000, 2000]), results=np.array([[0.0, 0.0, 10.0], [1.0, 2.0, 6.0]]))
-    curves = rl.load_curves(config, [run])
+    curves = results.load_curves(config, [run])
     assert curves["timesteps"].tolist() == [1000, 2000]
     assert curves["return"].tolist() == pytest.approx([10 / 3, 3.0])  # not the median, 0 and 2
 
 
 def test_the_figures_curves_are_iqms_across_seeds() -> None:
-    from sb3_damsgrad.experiments import rl
 
     returns = {"td-amsgrad": [0.0, 0.0, 0.0, 100.0], "t-adam": [1.0, 2.0, 3.0, 4.0]}
     curves = pd.DataFrame(
@@ -504,7 +496,7 @@ def test_the_figures_curves_are_iqms_across_seeds() -> None:
         ],
         columns=["algo", "env", "variant", "seed", "timesteps", "return"],
     )
-    frames, points, intervals = rl.curve_iqms(curves, reps=200)
+    frames, points, intervals = results.curve_iqms(curves, reps=200)
     assert list(frames) == [1000, 2000]
     # the IQM of four runs is the mean of the middle two (the mean of the td-amsgrad runs is 26 and 27)
     np.testing.assert_allclose(points["td-amsgrad"], [1.0, 2.0])

@@ -19,6 +19,7 @@ from sb3_damsgrad.optim.presets import preset, preset_hyperparameters
 from sb3_damsgrad.zoo.hyperparams import ADAM_VARIANTS, TORCH_ADAM, check_beta3
 
 __all__ = [
+    "PROPOSAL",
     "TORCH_ADAM",
     "Variant",
     "add_variant_options",
@@ -31,6 +32,9 @@ __all__ = [
     "timescale",
     "variant_argument",
 ]
+
+#: the variant the reports compare with each other one: the paper's proposal
+PROPOSAL = "td-amsgrad"
 
 _DISPLAY_NAMES = {
     "adam": "Adam",
