@@ -331,15 +331,21 @@ def _fused_damsgrad(
         _fused_adam(lists, everything, lr=lr, beta1=beta1, **kernel)
     else:
         alone: list[int] = []
-        if device.type == "cpu" and max(numels) > t_momentum._CHUNK:
-            # A large CPU tensor steps on its own with beta_w as the kernel's beta1, which saves a pass
-            # over m. Reading beta_w costs no device sync on the CPU.
-            # in float64: the kernel takes 1 - beta1 from it, and beta_w near 1 in float32 would round
-            # away the digits of 1 - beta_w that weigh an outlier's gradient
+        if device.type == "cpu":
+            # Reading beta_w costs no device sync on the CPU. In float64: the kernel takes 1 - beta1 from
+            # it, and beta_w near 1 in float32 would round away the digits of 1 - beta_w that weigh an
+            # outlier's gradient.
             factors = (1.0 - one_minus_beta_w.double()).tolist()
             for i, n in enumerate(numels):
-                # beta_w = 1 (w = 0: an infinite distance) would make that correction 0 / 0
-                if n > t_momentum._CHUNK and factors[i] < 1.0:
+                if factors[i] == 1.0:
+                    # w = 0 (an infinite distance), or 1 - beta_w below float64's resolution: m stays, where the
+                    # kernel's correction would be 0 / 0 and the move of m below would cancel
+                    _step_keeping_m(*(tensors[i] for tensors in lists), lr=lr, beta1=beta1, beta2=beta2, eps=eps,
+                                    weight_decay=weight_decay)  # fmt: skip
+                    alone.append(i)
+                elif n > t_momentum._CHUNK or factors[i] > _KERNEL_BETA1:
+                    # A large CPU tensor steps on its own with beta_w as the kernel's beta1, which saves a pass
+                    # over m; so does one whose 1 - beta_w is below the kernel's 1 - b, whose move of m would cancel
                     correction = _bias_correction_ratio(factors[i], beta1, host_steps[i])
                     _fused_adam(lists, [i], lr=lr * correction, beta1=factors[i], **kernel)
                     alone.append(i)
@@ -364,6 +370,21 @@ def _fused_damsgrad(
         del decayed_grads
     if replacement_counters is not None:
         _count_replacements(replacement_counters, exp_avg_sqs, max_exp_avg_sqs)
+
+
+def _step_keeping_m(
+    param: Tensor, grad: Tensor, exp_avg: Tensor, exp_avg_sq: Tensor, max_exp_avg_sq: Tensor, step_t: Tensor,
+    *, lr: float, beta1: float, beta2: float, eps: float, weight_decay: float,
+) -> None:  # fmt: skip
+    """The kernel's step of one CPU tensor with ``m`` as it is (``beta_w = 1``): ``v``, ``v_max``
+    (decayed by ``beta3`` and its step counted already) and the parameter."""
+    if weight_decay != 0:
+        grad = grad.add(param, alpha=weight_decay)
+    exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+    torch.maximum(max_exp_avg_sq, exp_avg_sq, out=max_exp_avg_sq)
+    step = step_t.item()
+    denom = (max_exp_avg_sq.sqrt() / (1 - beta2**step) ** 0.5).add_(eps)
+    param.addcdiv_(exp_avg, denom, value=-lr / (1 - beta1**step))
 
 
 def _bias_correction_ratio(kernel_beta1: float, beta1: float, step: float) -> float:
