@@ -128,10 +128,12 @@ def complete_loaded(
                 continue
             if not isinstance(p_state["step"], Tensor):
                 p_state["step"] = torch.tensor(float(p_state["step"]), dtype=_get_scalar_dtype())
+            elif p_state["step"].dim():  # one element (checked), as torch's Adam takes it: the paths step 0-dim counts
+                p_state["step"] = p_state["step"].reshape(())
             if "max_exp_avg_sq" not in p_state:
                 p_state["max_exp_avg_sq"] = p_state["exp_avg_sq"].clone(memory_format=torch.preserve_format)
             if key in saved_t_weights:
                 # torch's loading cast it to the parameter's dtype, which rounds a float32 weight
-                p_state["t_weight"] = saved_t_weights[key].to(p.device, accumulation_dtype(p.dtype), copy=True)
+                p_state["t_weight"] = saved_t_weights[key].to(p.device, accumulation_dtype(p.dtype), copy=True).reshape(())
             elif "t_weight" not in p_state:
                 p_state["t_weight"] = initial_t_weight(p, beta1)
