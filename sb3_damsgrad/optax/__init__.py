@@ -15,11 +15,12 @@ except ModuleNotFoundError as error:  # pragma: no cover - exercised where the e
     raise MissingExtraError("jax", error.name or "jax", "sb3_damsgrad.optax") from error
 
 from sb3_damsgrad.optax.alias import PRESETS, amsgrad, damsgrad, plain_adam, preset, t_adam, t_amsgrad, td_amsgrad
-from sb3_damsgrad.optax.replacements import replacement_counts, replacement_states
+from sb3_damsgrad.optax.replacements import ReplacementReading, replacement_counts, replacement_states, replacements_between
 from sb3_damsgrad.optax.transform import ScaleByDAmsGradState, scale_by_damsgrad
 
 __all__ = [
     "PRESETS",
+    "ReplacementReading",
     "ScaleByDAmsGradState",
     "amsgrad",
     "damsgrad",
@@ -27,6 +28,7 @@ __all__ = [
     "preset",
     "replacement_counts",
     "replacement_states",
+    "replacements_between",
     "scale_by_damsgrad",
     "t_adam",
     "t_amsgrad",

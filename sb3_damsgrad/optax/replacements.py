@@ -20,11 +20,13 @@ class ReplacementReading(NamedTuple):
     """The counters of one :class:`ScaleByDAmsGradState` at one moment, on the host.
 
     :param count: the state's step count
+    :param counted: the steps it counted replacements on
     :param replaced: per leaf, the wrapping uint32 count of replaced elements
     :param sizes: per leaf, its number of elements
     """
 
     count: int
+    counted: int
     replaced: np.ndarray
     sizes: np.ndarray
 
@@ -46,9 +48,9 @@ def replacement_counts(opt_state: Any) -> list[ReplacementReading]:
     """
     readings = []
     for state in replacement_states(opt_state):
-        count, replaced = jax.device_get((state.count, jax.tree.leaves(state.replaced)))
+        count, counted, replaced = jax.device_get((state.count, state.counted, jax.tree.leaves(state.replaced)))
         sizes = np.array([leaf.size for leaf in jax.tree.leaves(state.nu)], dtype=np.int64)
-        readings.append(ReplacementReading(int(count), np.asarray(replaced, dtype=np.uint32), sizes))
+        readings.append(ReplacementReading(int(count), int(counted), np.asarray(replaced, dtype=np.uint32), sizes))
     return readings
 
 
@@ -62,6 +64,6 @@ def replacements_between(earlier: ReplacementReading | None, later: ReplacementR
     :return: ``(replaced, total)``
     """
     if earlier is None or earlier.count > later.count or earlier.sizes.shape != later.sizes.shape:
-        earlier = ReplacementReading(0, np.zeros_like(later.replaced), later.sizes)  # a fresh or swapped state
+        earlier = ReplacementReading(0, 0, np.zeros_like(later.replaced), later.sizes)  # a fresh or swapped state
     replaced = int((later.replaced - earlier.replaced).astype(np.int64).sum())  # uint32 differences wrap
-    return replaced, (later.count - earlier.count) * int(later.sizes.sum())
+    return replaced, (later.counted - earlier.counted) * int(later.sizes.sum())
