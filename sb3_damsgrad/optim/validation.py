@@ -77,8 +77,12 @@ def validate_hyperparameters(group: dict[str, Any]) -> None:
 
 
 def check_k_dof_fits(k_dof: float, params: list[Tensor]) -> None:
-    """Raise a ``ValueError`` if ``k_dof`` times a tensor's size overflows the dtype t-Adam's weight
-    is computed in (the weight would be NaN); ``math.inf`` is the limit such a ``k_dof`` approaches.
+    """Raise a ``ValueError`` if t-Adam's weight of a tensor cannot be computed in the dtype it is kept in.
+
+    At the large end ``k_dof * numel`` overflows (the weight would be NaN; ``math.inf`` is the limit
+    such a ``k_dof`` approaches). At the small end the weight of an all-zero gradient,
+    ``(1 + k_dof) / k_dof``, overflows, or its running sum ``W`` does, up to ``1 / eps`` times it
+    (``beta1`` closer to 1 than the dtype's ``eps`` is 1): below ``1 / (max * eps)`` the parameters would turn NaN.
 
     :param k_dof: t-Adam's degrees of freedom per element
     :param params: the parameters of the group
@@ -94,6 +98,12 @@ def check_k_dof_fits(k_dof: float, params: list[Tensor]) -> None:
             raise ValueError(
                 f"Invalid k_dof={k_dof!r}: t-Adam's weight needs k_dof * numel, which for a parameter of "
                 f"{p.numel()} elements exceeds {info.max:.3g}, the largest {dtype} number (math.inf gives the usual momentum)"
+            )
+        smallest = 1.0 / (info.max * info.eps)
+        if k_dof < smallest:
+            raise ValueError(
+                f"Invalid k_dof={k_dof!r}: t-Adam's weight of a zero gradient is (1 + k_dof) / k_dof, whose running sum "
+                f"overflows {dtype} for a k_dof below {smallest:.3g}"
             )
 
 
