@@ -108,8 +108,9 @@ class DAmsGrad(Optimizer):
     ``torch.optim.Adam(amsgrad=True)``; values in between decay the maximum second momentum so the
     learning rate recovers when gradients shrink.
 
-    :param params: iterable of parameters or param groups (each group may set its own ``lr``,
-        ``betas``, ``beta3``, ``eps``, ``weight_decay``, ``k_dof``)
+    :param params: iterable of real floating point parameters or param groups (each group may set its
+        own ``lr``, ``betas``, ``beta3``, ``eps``, ``weight_decay``, ``k_dof``); complex parameters are
+        refused by name (keep such a parameter real, as ``torch.view_as_real`` gives it, and view it as complex in the model)
     :param lr: learning rate
     :param betas: decay rates ``(beta1, beta2)`` of the first and second momentum, each in [0, 1)
     :param beta3: decay rate of the maximum second momentum, in [0, 1]
@@ -208,6 +209,12 @@ class DAmsGrad(Optimizer):
         # (name, tensor) pairs as torch takes them; anything else torch's add_param_group refuses
         tensors = [p[1] if isinstance(p, tuple) and len(p) == 2 else p for p in params]
         tensors = [p for p in tensors if isinstance(p, Tensor)]
+        for i, p in enumerate(tensors):
+            if p.is_complex():
+                raise ValueError(
+                    f"DAmsGrad does not take complex parameters: parameter {i} of param group {len(self.param_groups)} "
+                    f"is {p.dtype} (keep it real, as torch.view_as_real gives it, and view it as complex in the model)"
+                )
         check_k_dof_fits(merged["k_dof"], tensors)
         if merged["fused"]:
             for p in tensors:
