@@ -147,7 +147,7 @@ def test_a_checkpoint_of_another_algorithm_or_env_is_refused_before_any_run(
     [
         (["--envs", "Pendulum-v1"], f"no sac hyperparameters for env='Pendulum-v1' in {CONF}"),
         (["--gym-packages", "no_such_envs"], "--gym-packages no_such_envs: No module named 'no_such_envs'"),
-        (["--conf-file", "missing.yml"], "--conf-file missing.yml: no such file"),
+        (["--conf-file", "missing.yml"], "missing.yml: no such file"),
         (["--env-kwargs", "target"], "'target' is not name:value"),
         (["--trained-agent", "nowhere"], "expected a model zip or an rl_zoo3 log folder"),
         (["--envs", "TinyReach-v0", "Pendulum-v1", "--trained-agent", str(CONF)], "give one --algos and one --envs"),

@@ -9,6 +9,7 @@ import shlex
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -160,10 +161,15 @@ def check_options(args: argparse.Namespace, config: RunConfig, runs: Sequence[Ru
         raise ValueError(f"--scheduler {args.scheduler} is a dask scheduler: give --backend dask too")
     if args.backend == "dask" and importlib.util.find_spec("dask") is None:
         raise ValueError('--backend dask needs dask: pip install "sb3-damsgrad[distributed]"')
+    if args.trained_agent is not None and (len(set(args.algos)) != 1 or len(set(args.envs)) != 1):
+        raise ValueError("--trained-agent continues one agent: give one --algos and one --envs")
     if args.eval_freq > args.steps:
         raise ValueError(f"--eval-freq {args.eval_freq} > --steps {args.steps}: the runs would never be evaluated")
     if config.conf_file is not None and not config.conf_file.is_file():
         raise ValueError(f"--conf-file {config.conf_file}: no such file")
+    agent = None if args.trained_agent is None else find_trained_agent(args.trained_agent, args.envs[0])
+    if agent is not None and config.conf_file is None and agent.config is not None:
+        config = replace(config, conf_file=agent.config)  # the hyperparameters it was trained with
     import_env_packages(config.gym_packages)
     for algo, env, variant in sorted({(run.algo, run.env, run.variant) for run in runs}, key=str):
         variant_entry(algo, env, variant, config.log_freq, config.conf_file)
@@ -176,16 +182,11 @@ def check_options(args: argparse.Namespace, config: RunConfig, runs: Sequence[Ru
         if env not in gymnasium.registry:
             packages = f" and --gym-packages {' '.join(config.gym_packages)}" if config.gym_packages else ""
             raise ValueError(f"env={env!r} is not registered with gymnasium (after rl_zoo3's envs{packages})")
-    if args.trained_agent is None:
+    if agent is None:
         return config
-    if len(args.algos) != 1 or len(args.envs) != 1:
-        raise ValueError("--trained-agent continues one agent: give one --algos and one --envs")
-    agent = find_trained_agent(args.trained_agent, args.envs[0])
-    if config.conf_file is None and agent.config is not None:
-        config = RunConfig(**{**vars(config), "conf_file": agent.config})
     algo, env = args.algos[0], args.envs[0]
     swap = check_agent(agent, algo, env, _entry(algo, env, config), env_kwargs_dict(config.env_kwargs))
-    return RunConfig(**{**vars(config), "trained_agent": agent.model, "swap": tuple(swap)})
+    return replace(config, trained_agent=agent.model, swap=tuple(swap))
 
 
 def _entry(algo: str, env: str, config: RunConfig) -> dict[str, Any]:

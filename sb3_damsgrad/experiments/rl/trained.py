@@ -76,9 +76,9 @@ def _missing_parameters(algo_class: type, data: dict[str, Any]) -> set[str]:
 
 
 def saved_algos(data: dict[str, Any]) -> list[str]:
-    """The rl_zoo3 algorithms that could have saved a checkpoint: those whose policies include its
-    policy class and which keep every constructor argument it holds (A2C and PPO share a policy class,
-    and only PPO saves ``n_epochs``).
+    """The rl_zoo3 algorithms that could have saved a checkpoint: of those whose policies include its
+    policy class, the ones whose constructor arguments it holds most of (A2C and PPO share a policy
+    class, and only PPO saves ``n_epochs``, only A2C ``use_rms_prop``).
 
     :param data: the checkpoint's data (``load_from_zip_file``)
     """
@@ -90,8 +90,8 @@ def saved_algos(data: dict[str, Any]) -> list[str]:
         for name, algo_class in ALGOS.items()
         if isinstance(policy, type) and any(policy is p for p in getattr(algo_class, "policy_aliases", {}).values())
     ]
-    complete = [name for name in candidates if not _missing_parameters(ALGOS[name], data)]
-    return complete or candidates
+    missing = {name: len(_missing_parameters(ALGOS[name], data)) for name in candidates}
+    return [name for name in candidates if missing[name] == min(missing.values())]
 
 
 def check_agent(
