@@ -164,7 +164,7 @@ def add_variant_options(parser: argparse.ArgumentParser, variants: Sequence[str]
 
 
 def _with_beta3(key: str, beta3: float) -> Variant:
-    # repr is the shortest text that reads back as the same float: :g's 6 digits made 0.9999995 beta3 = 1
+    # repr is the shortest text that reads back as the same float: :g's 6 digits would read 0.9999995 back as 1
     beta3 = check_beta3(float(beta3))
     return Variant(f"{key}(beta3={beta3!r})", key, beta3)
 

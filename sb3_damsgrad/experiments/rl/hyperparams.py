@@ -9,8 +9,8 @@ from typing import Any
 
 import yaml
 
-from sb3_damsgrad.experiments.common.variants import TORCH_ADAM, Variant
-from sb3_damsgrad.zoo.hyperparams import _is_atari, damsgrad_hyperparams
+from sb3_damsgrad.experiments.common.variants import Variant
+from sb3_damsgrad.zoo.hyperparams import ADAM_VARIANTS, _is_atari, damsgrad_hyperparams
 
 __all__ = ["ONE_AGENT", "read_conf_file", "source_entry", "variant_entry"]
 
@@ -72,12 +72,13 @@ def variant_entry(
     :param swap: for the forks of a trained agent, the agent's optimizers (as
         :func:`~sb3_damsgrad.sb3.swap.agent_optimizers` names them): rl_zoo3 loads the agent with its
         saved optimizers, and a DAmsGrad variant swaps them all when training starts
-        (:class:`~sb3_damsgrad.SwapOptimizerCallback`), keeping their moments; torch-adam continues as it is
+        (:class:`~sb3_damsgrad.SwapOptimizerCallback`), keeping their moments; torch-adam (and the other
+        variants of torch Adam) continues with the saved optimizers
     """
     entry = damsgrad_hyperparams(
         algo, env, variant.preset, log_freq, beta3=variant.beta3, params=source_entry(algo, env, conf_file)
     )
-    if swap is not None and variant.preset != TORCH_ADAM:
+    if swap is not None and variant.preset not in ADAM_VARIANTS:
         kwargs = {} if variant.beta3 is None else {"beta3": variant.beta3}
         entry["callback"] = [
             {
