@@ -182,8 +182,8 @@ def test_bootstrap_cis_are_reproducible_and_leave_numpy_alone() -> None:
         (["--hyperparams", "callback:[]"], "'callback' cannot be overridden"),
         (["--algos", "ars", "--envs", "HalfCheetahBulletEnv-v0"], "algo='ars' trains without a gradient optimizer"),
         (["--algos", "a2c", "--envs", "atari"], "already sets optimizer_class"),
-        (["--scheduler", "tcp://127.0.0.1:8786"], "give --backend dask too"),  # it ran locally without a word
-        # rl_zoo3 raised a TypeError only once the first run had built its environments
+        (["--scheduler", "tcp://127.0.0.1:8786"], "give --backend dask too"),  # not run locally without a word
+        # rl_zoo3 would raise a TypeError only once the first run has built its environments
         (
             ["--hyperparams", "learnin_starts:10"],
             "'learnin_starts': neither rl_zoo3 nor TD3 takes it; did you mean learning_starts",
@@ -331,7 +331,7 @@ def test_rates_dumped_twice_at_one_step_keep_the_later_record(tmp_path: Path) ->
 
 
 def test_a_run_with_a_nan_return_is_left_out_by_name() -> None:
-    """A NaN blanked its variant's statistics and dropped its evaluation from every variant's curve."""
+    """A NaN would blank its variant's statistics and drop its evaluation from every variant's curve."""
 
     rows = [
         ("sac", "Env-v0", v, s, t, float(s + t / 1000))
@@ -423,9 +423,9 @@ def test_the_report_names_a_run_left_out_for_nan_returns(tmp_path: Path, with_na
 
 
 def test_report_only_rebuilds_a_grid_of_torch_adam_first(tmp_path: Path) -> None:
-    """torch-adam's beta3 is an empty cell of runs.csv: --report-only crashed on a grid of torch-adam
-    alone (KeyError 'beta3') and moved the column when its runs came first. The report states the
-    software and machine the runs recorded, not those of whoever writes it again."""
+    """torch-adam's beta3 is an empty cell of runs.csv: --report-only rebuilds a grid of torch-adam
+    alone, and keeps the columns where its runs come first. The report states the software and
+    machine the runs recorded, not those of whoever writes it again."""
     import warnings
 
     config = grid.RunConfig(tmp_path, steps=2000, eval_freq=1000)

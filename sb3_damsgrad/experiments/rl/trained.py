@@ -70,8 +70,8 @@ def find_trained_agent(path: Path, env: str) -> TrainedAgent:
 
 
 def _missing_parameters(algo_class: type, data: dict[str, Any]) -> set[str]:
-    own = inspect.signature(algo_class.__init__).parameters
-    skipped = {"self", "policy", "env", "tensorboard_log", "verbose", "seed", "device", "_init_setup_model"}
+    own = inspect.signature(algo_class).parameters
+    skipped = {"policy", "env", "tensorboard_log", "verbose", "seed", "device", "_init_setup_model"}
     return {name for name, p in own.items() if name not in skipped and p.kind is p.POSITIONAL_OR_KEYWORD} - set(data)
 
 
