@@ -74,6 +74,6 @@ class PhaseSchedule:
         if total_steps < needed:
             raise ValueError(
                 f"phase_steps={self.phase_steps} does not fit a run of {total_steps} steps: {self.phases} phases of "
-                f"{self.phase_steps} steps per copy x {n_envs} copies need {needed} (give -n >= {needed}, or a smaller "
-                f"phase_steps, e.g. {max(1, total_steps // (self.phases * n_envs))})"
+                f"{self.phase_steps} steps per copy x {n_envs} copies need {needed} (run >= {needed} steps, or give a "
+                f"smaller phase_steps, e.g. {max(1, total_steps // (self.phases * n_envs))})"
             )

@@ -21,7 +21,7 @@ import itertools
 import json
 import math
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +29,9 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from sb3_damsgrad.envs import task_schedule
+from sb3_damsgrad.envs import TASKS, task_schedule
 
-__all__ = ["load_episodes", "main", "phase_report", "phase_scores", "run_phases"]
+__all__ = ["check_schedule", "load_episodes", "main", "phase_report", "phase_scores", "run_phases"]
 
 KEYS = ["algo", "env", "variant", "seed"]
 REFERENCE = "torch-adam"
@@ -49,6 +49,33 @@ def _flag_values(args: list[str], flag: str) -> list[str]:
     return values
 
 
+def _env_kwargs(entries: Sequence[str]) -> dict[str, Any]:
+    """rl_zoo3's ``--env-kwargs`` entries (``name:value``) as its StoreDict reads them."""
+    kwargs = {}
+    for entry in entries:
+        name, _, value = entry.partition(":")
+        kwargs[name] = ast.literal_eval(value)
+    return kwargs
+
+
+def check_schedule(env: str, entry: dict[str, Any], env_kwargs: Sequence[str], steps: int) -> None:
+    """Refuse, before any run starts, a non-stationary task whose phases do not fit ``--steps``, or
+    env kwargs its wrapper does not take; any other env passes.
+
+    :param env: environment id
+    :param entry: the run's hyperparameters (its ``n_envs``)
+    :param env_kwargs: ``--env-kwargs``, e.g. ``("phase_steps:6250",)``
+    :param steps: ``--steps``
+    :raises ValueError: naming the option
+    """
+    try:
+        schedule = task_schedule(env, _env_kwargs(env_kwargs))
+        if schedule is not None:
+            schedule.check_fits(steps, int(entry.get("n_envs", 1)))
+    except ValueError as error:
+        raise ValueError(f"--env-kwargs / --steps of {env}: {error}") from None
+
+
 def run_phases(info: dict[str, Any]) -> dict[str, Any]:
     """A finished run's schedule: its switch points in environment steps, and its optimizer updates per rollout.
 
@@ -57,11 +84,7 @@ def run_phases(info: dict[str, Any]) -> dict[str, Any]:
         ``rollout_steps`` and ``updates_per_rollout`` (PPO-style agents; ``None`` otherwise)
     """
     args = [str(token) for token in info["args"]]
-    kwargs = {}
-    for entry in _flag_values(args, "--env-kwargs"):
-        name, _, value = entry.partition(":")
-        kwargs[name] = ast.literal_eval(value)  # as rl_zoo3's StoreDict reads it
-    schedule = task_schedule(info["env"], kwargs)
+    schedule = task_schedule(info["env"], _env_kwargs(_flag_values(args, "--env-kwargs")))
     if schedule is None:
         raise ValueError(f"{info['env']} is no task of sb3_damsgrad.envs: it has no phases")
     entry = yaml.safe_load(Path(args[args.index("-conf") + 1]).read_text())[info["env"]]
@@ -89,6 +112,8 @@ def load_episodes(out: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     episodes, schedules = [], []
     for path in sorted(out.glob("runs/*/*/*/seed*/run.json")):
         info = json.loads(path.read_text())
+        if info["env"] not in TASKS:  # a fixed task of the same grid has no phases
+            continue
         phases = run_phases(info)
         key = {k: info[k] for k in KEYS}
         schedules.append({**key, **{k: json.dumps(v) if isinstance(v, list) else v for k, v in phases.items()}})

@@ -12,7 +12,7 @@ import yaml
 
 pytest.importorskip("rliable")
 
-from sb3_damsgrad.experiments.nonstationary_rl import phase_report
+from sb3_damsgrad.experiments.nonstationary_rl import check_schedule, phase_report
 
 ENV = "InvertedPendulumSwingupRewardScaleBulletEnv-v0"
 
@@ -78,3 +78,12 @@ def test_phase_report(tmp_path: Path) -> None:
     (tmp_path / "runs").rmdir()
     assert phase_report(tmp_path, reps=50) == text
     assert (tmp_path / "phases_iqm_train.csv").read_text() == first
+
+
+def test_check_schedule_refuses_what_does_not_fit_by_name() -> None:
+    check_schedule(ENV, {"n_envs": 8}, ("phase_steps:6250",), 200_000)
+    check_schedule("InvertedPendulumSwingupBulletEnv-v0", {"n_envs": 8}, (), 10)  # no phases: nothing to fit
+    with pytest.raises(ValueError, match=r"--env-kwargs / --steps of .*: phase_steps=6250 does not fit a run of 199999 steps"):
+        check_schedule(ENV, {"n_envs": 8}, ("phase_steps:6250",), 199_999)
+    with pytest.raises(ValueError, match=r"takes no env kwargs \['phase_step'\]"):
+        check_schedule(ENV, {"n_envs": 8}, ("phase_step:6250",), 200_000)

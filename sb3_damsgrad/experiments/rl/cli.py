@@ -15,10 +15,12 @@ from typing import Any
 
 import pandas as pd
 
+from sb3_damsgrad.envs import TASKS
 from sb3_damsgrad.experiments.common.arguments import positive_int, zoo_hyperparameter
 from sb3_damsgrad.experiments.common.output import add_output_options, resolve_output_dir
 from sb3_damsgrad.experiments.common.seeds import add_seed_options, seeds_from_args
 from sb3_damsgrad.experiments.common.variants import PROPOSAL, TORCH_ADAM, beta3_argument, expand_variants, variant_argument
+from sb3_damsgrad.experiments.nonstationary_rl import check_schedule, phase_report
 from sb3_damsgrad.experiments.rl.grid import GridInterrupted, Run, RunConfig, check_resumable, plan, run_all
 from sb3_damsgrad.experiments.rl.hyperparams import source_entry, variant_entry
 from sb3_damsgrad.experiments.rl.results import report, saved_results
@@ -172,7 +174,8 @@ def check_options(args: argparse.Namespace, config: RunConfig, runs: Sequence[Ru
         config = replace(config, conf_file=agent.config)  # the hyperparameters it was trained with
     import_env_packages(config.gym_packages)
     for algo, env, variant in sorted({(run.algo, run.env, run.variant) for run in runs}, key=str):
-        variant_entry(algo, env, variant, config.log_freq, config.conf_file)
+        entry = variant_entry(algo, env, variant, config.log_freq, config.conf_file)
+        check_schedule(env, entry, config.env_kwargs, config.steps)  # a non-stationary task's phases fit the runs
     for algo in sorted({run.algo for run in runs}):  # every override goes to every algo
         try:
             check_override_names(algo, [override.partition(":")[0] for override in config.overrides])
@@ -279,5 +282,7 @@ def main(args: argparse.Namespace) -> int:
     print(
         report(runs, config, infos, reps=args.bootstrap_reps, command_line=command_line(args), results=results, start=starts)
     )
+    if any(run.env in TASKS for run in runs):  # the non-stationary tasks' report per phase (phases.md)
+        print(phase_report(config.output_dir, args.bootstrap_reps))
     print(f"wall time {time.perf_counter() - start:.0f} s; results in {config.output_dir}")
     return 0
