@@ -410,6 +410,10 @@ def phase_report(out: Path, reps: int = 2000) -> str:
         schedules.to_csv(out / "phase_schedules.csv", index=False)
     else:
         episodes, schedules = pd.read_csv(out / "episodes.csv"), pd.read_csv(out / "phase_schedules.csv")
+    if schedules.empty:
+        text = "# Per-phase report\n\nNo finished run of a task of sb3_damsgrad.envs yet.\n"
+        (out / "phases.md").write_text(text)
+        return text
     read = lambda name: pd.read_csv(out / name) if (out / name).exists() else pd.DataFrame(columns=[*KEYS, "timesteps"])  # noqa: E731
     runs, curves, rates = read("runs.csv"), read("curves.csv"), read("replacement_rates.csv")
     done = schedules[KEYS].apply(tuple, axis=1)
