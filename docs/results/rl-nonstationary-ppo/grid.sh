@@ -4,7 +4,8 @@
 # 200,000 steps a run, one run at a time. It adds one seed to every variant per round, so that a stopped
 # grid leaves whole seeds; run it again to resume (`sb3-damsgrad rl` skips finished runs and redoes a
 # half-finished one). SEEDS (default 10) is the number of seeds to reach; JOBS (default 1) runs in parallel.
-# Each round writes the report (report.md, CSVs, curves.png) and the per-phase report (phases.md) of the runs so far.
+# Each round writes the report (report.md, CSVs, curves.png) and the per-phase report (phases.md) of the runs so
+# far, over the earlier round's (--overwrite: the folder holds results; finished runs are kept and skipped).
 cd "$(dirname "$0")/../../.." || exit 1
 OUT=docs/results/rl-nonstationary-ppo
 for seeds in $(seq 1 "${SEEDS:-10}"); do
@@ -13,6 +14,5 @@ for seeds in $(seq 1 "${SEEDS:-10}"); do
     --variants torch-adam "d-amsgrad(beta3=0.9995)" amsgrad adam-rel reset-at-switch "d-amsgrad(beta3=0.999)" \
       d-amsgrad adam-equal-betas td-amsgrad \
     --seeds "$seeds" --steps 200000 --eval-freq 10000 --eval-episodes 3 --jobs "${JOBS:-1}" \
-    --output-dir "$OUT" --no-progress "$@" || exit $?
-  python -m sb3_damsgrad.experiments.nonstationary_rl "$OUT" > "$OUT/phases.log" || true
+    --output-dir "$OUT" --overwrite --no-progress "$@" || exit $?
 done
