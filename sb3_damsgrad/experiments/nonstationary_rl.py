@@ -329,8 +329,8 @@ def performance_profiles(scores: pd.DataFrame, column: str, reps: int = 2000, se
 
 
 def plot(episodes: pd.DataFrame, rates: pd.DataFrame, scores: pd.DataFrame, schedules: pd.DataFrame, path: Path) -> None:
-    """Training returns (IQM across seeds of 10,000-step bins) and replacement rates, with the
-    switches marked, beside the performance profiles.
+    """One row per task: training returns (IQM across seeds of 10,000-step bins) and replacement
+    rates, with the switches marked, beside the performance profiles.
 
     :param episodes: from :func:`load_episodes`
     :param rates: the grid's ``replacement_rates.csv``
@@ -342,24 +342,34 @@ def plot(episodes: pd.DataFrame, rates: pd.DataFrame, scores: pd.DataFrame, sche
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from scipy import stats
 
     variants = list(dict.fromkeys(schedules["variant"]))
     colors = {v: plt.get_cmap("tab10")(i % 10) for i, v in enumerate(variants)}
-    switches = json.loads(schedules["switches"].iloc[0])
-    values = json.loads(schedules["values"].iloc[0])
-    fig, axes = plt.subplots(1, 3, figsize=(19, 5.5))
+    tasks = list(dict.fromkeys(zip(schedules["algo"], schedules["env"])))
+    fig, rows = plt.subplots(len(tasks), 3, figsize=(19, 5.5 * len(tasks)), squeeze=False)
+    for axes, (algo, env) in zip(rows, tasks):
+        frames = {"episodes": episodes, "rates": rates, "scores": scores, "schedules": schedules}
+        task = {name: f[(f["algo"] == algo) & (f["env"] == env)] if len(f) else f for name, f in frames.items()}
+        _plot_task(axes, task, colors)
+        axes[0].set_title(f"{algo.upper()} {env}", fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _plot_task(axes: Any, task: dict[str, pd.DataFrame], colors: dict[str, Any]) -> None:
+    from scipy import stats
+
+    switches = json.loads(task["schedules"]["switches"].iloc[0])
+    values = json.loads(task["schedules"]["values"].iloc[0])
     width = 10_000
-    for variant in variants:
-        mine = episodes[episodes["variant"] == variant].copy()
-        if mine.empty:
-            continue
-        mine["bin"] = (mine["timesteps"] - 1) // width
-        per_seed = mine.groupby(["bin", "seed"])["original_return"].mean().unstack()
+    for variant, mine in task["episodes"].groupby("variant", sort=False):
+        bins = (mine["timesteps"] - 1) // width
+        per_seed = mine.groupby([bins, "seed"])["original_return"].mean().unstack()
         iqm = per_seed.apply(lambda row: stats.trim_mean(row.dropna(), 0.25), axis=1)
-        axes[0].plot(
-            (iqm.index + 0.5) * width, iqm.to_numpy(), color=colors[variant], label=f"{variant} ({per_seed.shape[1]})"
-        )
+        label = f"{variant} ({per_seed.shape[1]} seeds)"
+        axes[0].plot((iqm.index + 0.5) * width, iqm.to_numpy(), color=colors[variant], label=label)
+    rates = task["rates"]
     for variant, group in rates.groupby("variant", sort=False) if len(rates) else []:
         mean = group[group["optimizer"] == "policy"].groupby("timesteps")["rate"].mean()
         axes[1].plot(mean.index, mean.to_numpy(), color=colors.get(variant), label=variant)
@@ -371,18 +381,16 @@ def plot(episodes: pd.DataFrame, rates: pd.DataFrame, scores: pd.DataFrame, sche
     axes[0].set_ylabel("training episode return, task's units (IQM over seeds)")
     axes[0].legend(fontsize="x-small")
     axes[1].set_ylabel("policy v_max replacement rate (mean over seeds)")
-    axes[1].legend(fontsize="x-small")
-    profile = performance_profiles(scores, "train_return", reps=500)
+    if len(rates):
+        axes[1].legend(fontsize="x-small")
+    profile = performance_profiles(task["scores"], "train_return", reps=500)
     for variant, curve in profile["profiles"].items():
         axes[2].plot(profile["taus"], curve, color=colors[variant], label=variant)
         low, high = profile["intervals"][variant]
         axes[2].fill_between(profile["taus"], low, high, color=colors[variant], alpha=0.15)
     axes[2].set_xlabel("return tau (per phase, training episodes)")
     axes[2].set_ylabel("fraction of (run, phase) scores > tau")
-    axes[2].set_title("performance profiles (rliable, 95% CIs)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    axes[2].set_title("performance profiles (rliable, 95% CIs)", fontsize="small")
 
 
 def _markdown(frame: pd.DataFrame) -> str:
@@ -436,8 +444,12 @@ def phase_report(out: Path, reps: int = 2000) -> str:
         "# Per-phase report\n\n"
         f"Written by `python -m sb3_damsgrad.experiments.nonstationary_rl {out.name}` from the runs of `report.md`: "
         f"{len(schedules)} finished runs ({', '.join(f'{v}: {n}' for v, n in seeds.items())} seeds). "
-        f"Switches after environment steps {json.loads(schedules['switches'].iloc[0])}, "
-        f"scales {json.loads(schedules['values'].iloc[0])}. Returns in the task's own units. "
+        f"Switches after environment steps {json.loads(schedules['switches'].iloc[0])}; "
+        + "; ".join(
+            f"{env}: x{' -> x'.join(f'{v:g}' for v in json.loads(values))}"
+            for env, values in schedules.drop_duplicates("env")[["env", "values"]].itertuples(index=False)
+        )
+        + ". Returns in the task's own units. "
         "`phase` `all`: the whole run.\n\n"
         "## Training episodes: IQM across seeds of each run's mean return in the phase (95% CIs)\n\n"
         f"{_markdown(tables['iqm_train'])}\n"
