@@ -31,7 +31,7 @@ import yaml
 
 from sb3_damsgrad.envs import TASKS, task_schedule
 
-__all__ = ["check_schedule", "load_episodes", "main", "phase_report", "phase_scores", "run_phases"]
+__all__ = ["check_schedule", "load_episodes", "main", "phase_report", "phase_scores", "run_phases", "updates_table"]
 
 KEYS = ["algo", "env", "variant", "seed"]
 REFERENCE = "torch-adam"
@@ -241,7 +241,8 @@ def updates_table(runs: pd.DataFrame, schedules: pd.DataFrame) -> pd.DataFrame:
 
     The updates of PPO-style agents follow from their rollouts (``n_epochs`` times the batches of a
     rollout, at each rollout's end), whatever resets the optimizer's step counts (Adam-Rel); other
-    agents take the run's ``optimizer_updates`` in proportion to a phase's steps.
+    agents take the run's ``optimizer_updates`` in proportion to a phase's steps. The last phase
+    holds to the end of the last rollout, which SB3 collects in full.
 
     :param runs: the grid's ``runs.csv``
     :param schedules: from :func:`load_episodes`
@@ -257,7 +258,9 @@ def updates_table(runs: pd.DataFrame, schedules: pd.DataFrame) -> pd.DataFrame:
         b3 = float(beta3.iloc[0]) if len(beta3) else None
         if pd.notna(record.get("updates_per_rollout")):
             rollout, per = int(record["rollout_steps"]), int(record["updates_per_rollout"])
-            ends = np.arange(rollout, steps + 1, rollout)
+            # SB3 trains until a rollout ends at or past the run's steps
+            ends = rollout * np.arange(1, math.ceil(steps / rollout) + 1)
+            bounds[-1] = max(steps, int(ends[-1]))
             per_phase = [int(((ends > lo) & (ends <= hi)).sum()) * per for lo, hi in itertools.pairwise(bounds)]
         else:
             total = float(these["optimizer_updates"].median())

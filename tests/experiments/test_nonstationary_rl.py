@@ -12,7 +12,7 @@ import yaml
 
 pytest.importorskip("rliable")
 
-from sb3_damsgrad.experiments.nonstationary_rl import check_schedule, phase_report
+from sb3_damsgrad.experiments.nonstationary_rl import check_schedule, phase_report, updates_table
 
 ENV = "InvertedPendulumSwingupRewardScaleBulletEnv-v0"
 
@@ -67,6 +67,10 @@ def test_phase_report(tmp_path: Path) -> None:
     updates = pd.read_csv(tmp_path / "phases_updates.csv").set_index("variant")
     # rollouts of 2048 steps end at 2048, 4096, ...: two per phase of 4096 steps, 3 epochs x 4 batches each
     assert updates.loc["d-amsgrad", "updates_per_phase"] == "24 / 24 / 24 / 24"
+    # a run of 15,000 steps trains 8 rollouts, the last ending at 16,384 (in phase 3)
+    schedules = pd.read_csv(tmp_path / "phase_schedules.csv").assign(steps=15_000)
+    runs = pd.read_csv(tmp_path / "runs.csv")
+    assert updates_table(runs, schedules).iloc[0]["updates_per_phase"] == "24 / 24 / 24 / 24"
     assert updates.loc["d-amsgrad", "1/(1-beta3)"] == pytest.approx(1000)
     rates = pd.read_csv(tmp_path / "phases_rates.csv").iloc[0]
     assert rates["phase 1"] == 0.5 and rates["phase 2"] == pytest.approx(0.25) and rates["phase 2 last quarter"] == 0.5
