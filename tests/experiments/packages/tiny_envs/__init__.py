@@ -18,9 +18,13 @@ class TinyReach(gymnasium.Env[np.ndarray, np.ndarray]):
 
     :param target: where the point is to go, in [-1, 1]
     :param observation_size: the size of the observation, at least 2
+    :param render_mode: ``"rgb_array"`` (SB3's ``make_vec_env`` asks for it) or ``None``
     """
 
-    def __init__(self, target: float = 0.5, observation_size: int = 2) -> None:
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def __init__(self, target: float = 0.5, observation_size: int = 2, render_mode: str | None = None) -> None:
+        self.render_mode = render_mode
         self.target = float(target)
         self.observation_space = spaces.Box(-1.0, 1.0, shape=(observation_size,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
@@ -35,6 +39,12 @@ class TinyReach(gymnasium.Env[np.ndarray, np.ndarray]):
         super().reset(seed=seed)
         self.position = float(self.np_random.uniform(-1.0, 1.0))
         return self._observation(), {}
+
+    def render(self) -> np.ndarray:
+        """A 1 x 21 strip, white where the point is."""
+        frame = np.zeros((1, 21, 3), dtype=np.uint8)
+        frame[0, int(round((self.position + 1.0) * 10.0))] = 255
+        return frame
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self.position = float(np.clip(self.position + 0.5 * float(np.asarray(action).ravel()[0]), -1.0, 1.0))
