@@ -415,8 +415,14 @@ def phase_report(out: Path, reps: int = 2000) -> str:
     :param out: the grid's output folder (with ``runs.csv``, ``curves.csv`` and ``replacement_rates.csv``)
     :param reps: bootstrap replications
     """
+    read = lambda name: pd.read_csv(out / name) if (out / name).exists() else pd.DataFrame(columns=[*KEYS, "timesteps"])  # noqa: E731
+    runs, curves, rates = read("runs.csv"), read("curves.csv"), read("replacement_rates.csv")
     if (out / "runs").is_dir():
         episodes, schedules = load_episodes(out)
+        if len(runs):  # the runs of the command that wrote runs.csv, not every finished run in the folder
+            reported = set(runs[KEYS].apply(tuple, axis=1))
+            schedules = schedules[schedules[KEYS].apply(tuple, axis=1).isin(reported)].reset_index(drop=True)
+            episodes = episodes[episodes[KEYS].apply(tuple, axis=1).isin(reported)].reset_index(drop=True)
         episodes.to_csv(out / "episodes.csv", index=False)
         schedules.to_csv(out / "phase_schedules.csv", index=False)
     else:
@@ -425,8 +431,6 @@ def phase_report(out: Path, reps: int = 2000) -> str:
         text = "# Per-phase report\n\nNo finished run of a task of sb3_damsgrad.envs yet.\n"
         (out / "phases.md").write_text(text)
         return text
-    read = lambda name: pd.read_csv(out / name) if (out / name).exists() else pd.DataFrame(columns=[*KEYS, "timesteps"])  # noqa: E731
-    runs, curves, rates = read("runs.csv"), read("curves.csv"), read("replacement_rates.csv")
     done = schedules[KEYS].apply(tuple, axis=1)
     curves = curves[curves[KEYS].apply(tuple, axis=1).isin(set(done))] if len(curves) else curves
     scores = phase_scores(episodes, curves, schedules)
