@@ -1,5 +1,6 @@
-"""Every ```python block of README.md runs as written, each in a fresh interpreter, with SB3's
-``learn()`` cut to ``SB3_DAMSGRAD_README_STEPS`` environment steps (300 by default)."""
+"""Every ```python block of README.md, and of the documentation pages below, runs as written, each in
+a fresh interpreter, with SB3's ``learn()`` cut to ``SB3_DAMSGRAD_README_STEPS`` environment steps
+(300 by default)."""
 
 from __future__ import annotations
 
@@ -23,6 +24,14 @@ def python_blocks(text: str) -> list[str]:
 
 
 BLOCKS = python_blocks(README.read_text(encoding="utf-8"))
+#: documentation pages whose snippets are run too (those the README holds already run once)
+PAGES = ["index.md", "guide/sb3.md", "guide/replacement-rate.md", "experiments/rastrigin.md", "experiments/nonstationary.md"]
+PAGE_BLOCKS = [
+    pytest.param(block, id=f"{page}-{index + 1}")
+    for page in PAGES
+    for index, block in enumerate(python_blocks((ROOT / "docs" / page).read_text(encoding="utf-8")))
+    if block not in BLOCKS
+]
 
 
 def run_block(source: str, directory: Path) -> subprocess.CompletedProcess[str]:
@@ -58,3 +67,13 @@ def test_readme_python_block_runs(index: int, tmp_path: Path) -> None:
     if "verbose=1" in block and "VmaxReplacementCallback" in block:
         # the quick start promises the rates in SB3's stdout table, which groups keys under "damsgrad/"
         assert "| damsgrad/" in result.stdout and "|    actor_replacement_rate" in result.stdout, result.stdout[-3000:]
+
+
+def test_pages_have_their_snippets() -> None:
+    assert len(PAGE_BLOCKS) >= len(PAGES)
+
+
+@pytest.mark.parametrize("block", PAGE_BLOCKS)
+def test_docs_python_block_runs(block: str, tmp_path: Path) -> None:
+    result = run_block(block, tmp_path)
+    assert result.returncode == 0, f"failed:\n{block}\n{result.stdout[-3000:]}\n{result.stderr[-3000:]}"
