@@ -59,6 +59,8 @@ BARE += "Iterable Sequence Mapping Any Self".split()
 nitpick_ignore_regex = [
     (r"py:.*", rf"({'|'.join(EXTERNAL + STANDARD)})(\..*)?"),
     (r"py:.*", rf"({'|'.join(BARE)})"),
+    # the experiments' modules: their pages and --help document them, the API reference does not
+    (r"py:mod", r"sb3_damsgrad\.experiments(\..*)?"),
     # gymnasium.Wrapper's own attribute, named in the wrappers' docstrings
     (r"py:attr", r"env"),
     # private base classes that show-inheritance names
