@@ -32,8 +32,9 @@ from torch.optim.optimizer import Optimizer, ParamsT, _get_scalar_dtype, _get_va
 
 from sb3_damsgrad.optim import functional, t_momentum
 from sb3_damsgrad.optim.functional import IMPLEMENTATIONS, Workspace, damsgrad_workspace
+from sb3_damsgrad.optim.nonfinite import nonfinite_flags, raise_on_nonfinite
 from sb3_damsgrad.optim.replacements import ReplacementCount, ReplacementCounters
-from sb3_damsgrad.optim.state_dict import check_loadable, complete_loaded, loaded_steps_taken
+from sb3_damsgrad.optim.state_dict import check_loadable, complete_loaded, loaded_nonfinite, loaded_steps_taken
 from sb3_damsgrad.optim.t_momentum import initial_t_weight
 from sb3_damsgrad.optim.validation import (
     PATH_KEYS,
@@ -42,6 +43,7 @@ from sb3_damsgrad.optim.validation import (
     validate_flag,
     validate_hyperparameters,
     validate_learning,
+    validate_nonfinite,
     validate_track_every,
 )
 
@@ -139,6 +141,19 @@ class DAmsGrad(Optimizer):
         counting reads ``v`` and ``v_max`` once more per step; the counters stay on the device.
     :param track_every: count on every this many steps only (the attribute of that name can be
         changed later); the rates are then exact over the counted steps, at a fraction of the cost
+    :param nonfinite: what a step does with a gradient holding NaN or inf (also the attribute of
+        that name, saved in the state dict):
+
+        - ``"isolate"`` (the default): only that element of the parameter and its moments turns
+          non-finite, as with torch's Adam, on every path and whatever ``k_dof`` (t-Adam's distance
+          leaves such an element out, so its tensor's weight stays finite);
+        - ``"skip"``: a step in which any gradient of the optimizer is non-finite leaves every
+          parameter and state tensor as it was, and counts in :attr:`skipped_steps`. On the CPU the
+          check is read on the host (no device to sync with); on an accelerator the fused path masks
+          the step on the device, as torch's ``found_inf`` does, with no host sync (such a step then
+          counts in ``steps_taken``), and the other paths read the check (one sync);
+        - ``"raise"``: a ``RuntimeError`` naming the parameter, before anything changes (one sync
+          per parameter: for debugging).
     """
 
     def __init__(
@@ -156,6 +171,7 @@ class DAmsGrad(Optimizer):
         compiled: bool = False,
         track_replacements: bool = False,
         track_every: int = 1,
+        nonfinite: str = "isolate",
     ) -> None:
         if params is NO_PARAMS:
             name = type(self).__name__
@@ -177,6 +193,9 @@ class DAmsGrad(Optimizer):
         validate_hyperparameters(defaults)
         self.track_replacements = track_replacements
         self.track_every = track_every
+        self.nonfinite = nonfinite
+        self._skipped = 0
+        self._skipped_on_device: dict[torch.device, Tensor] = {}
         self._steps_taken = 0
         self._validated: dict[int, tuple[Any, ...]] = {}
         self._cache: dict[int, tuple[tuple[Any, ...], list[_Bucket]]] = {}
@@ -235,6 +254,21 @@ class DAmsGrad(Optimizer):
     @track_replacements.setter
     def track_replacements(self, value: bool) -> None:
         self._track_replacements = validate_flag("track_replacements", value)
+
+    @property
+    def nonfinite(self) -> str:
+        """The policy for non-finite gradients (see :class:`DAmsGrad`)."""
+        return self._nonfinite
+
+    @nonfinite.setter
+    def nonfinite(self, value: str) -> None:
+        self._nonfinite = validate_nonfinite(value)
+
+    @property
+    def skipped_steps(self) -> int:
+        """The steps ``nonfinite="skip"`` skipped since this optimizer was built or its state loaded
+        (reading a count kept on an accelerator syncs with it)."""
+        return self._skipped + sum(int(count.item()) for count in self._skipped_on_device.values())
 
     @property
     def track_every(self) -> int:
@@ -298,19 +332,22 @@ class DAmsGrad(Optimizer):
     def __getstate__(self) -> dict[str, Any]:
         state = super().__getstate__()
         # a copy keeps counting as the original does (the counts themselves stay with the original)
-        state.update(track_replacements=self.track_replacements, track_every=self.track_every)
+        state.update(track_replacements=self.track_replacements, track_every=self.track_every, nonfinite=self.nonfinite)
         state["_steps_taken"] = self._steps_taken
+        state["_skipped"] = self.skipped_steps
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         # torch's load_state_dict comes through here too, on a live optimizer whose counts must survive
         super().__setstate__(state)
-        for name, default in (("track_replacements", False), ("track_every", 1)):
+        for name, default in (("track_replacements", False), ("track_every", 1), ("nonfinite", "isolate")):
             if name in self.__dict__:  # from __getstate__: the property checks it
                 setattr(self, name, self.__dict__.pop(name))
             self.__dict__.setdefault(f"_{name}", default)
         self.__dict__.setdefault("_validated", {})
         self.__dict__.setdefault("_steps_taken", 0)
+        self.__dict__.setdefault("_skipped", 0)
+        self.__dict__.setdefault("_skipped_on_device", {})
         self.__dict__.setdefault("_replacements", ReplacementCounters())
         self._cache = {}
         # a torch Adam's groups, loaded, have none of these yet (load_state_dict then sets this optimizer's)
@@ -409,12 +446,15 @@ class DAmsGrad(Optimizer):
 
     def state_dict(self) -> dict[str, Any]:
         """torch's state dict, plus ``steps_taken``: the number of steps, which sets the steps that
-        ``track_every`` counts replacements on, so that a resumed run counts on the same steps.
+        ``track_every`` counts replacements on, so that a resumed run counts on the same steps; and
+        ``nonfinite`` with ``skipped_steps``, the policy and its count.
 
         :return: the state dict
         """
         state_dict = super().state_dict()
         state_dict["steps_taken"] = self._steps_taken
+        state_dict["nonfinite"] = self.nonfinite
+        state_dict["skipped_steps"] = self.skipped_steps
         return state_dict
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -435,6 +475,7 @@ class DAmsGrad(Optimizer):
             for index, (saved, kept, group) in enumerate(zip(state_dict["param_groups"], own, self.param_groups)):
                 check_loadable(index, saved, kept, state_dict["state"], group["params"])
             loaded["steps_taken"] = loaded_steps_taken(state_dict)
+            loaded["nonfinite"] = loaded_nonfinite(state_dict, self.nonfinite)
             self._drop_cache()
             loaded["groups"] = state_dict["param_groups"]
             loaded["t_weights"] = {
@@ -447,6 +488,8 @@ class DAmsGrad(Optimizer):
             # the first post-hook: the caller's see the state as it will step
             complete_loaded(self.state, self.param_groups, loaded["groups"], own, loaded["t_weights"])
             self._steps_taken = loaded["steps_taken"]
+            self._nonfinite, self._skipped = loaded["nonfinite"]
+            self._skipped_on_device = {}
 
         handles = (
             self.register_load_state_dict_pre_hook(check),
@@ -474,6 +517,31 @@ class DAmsGrad(Optimizer):
             with torch.enable_grad():
                 loss = closure()
 
+        stepped = self._checked_groups()
+        found_inf = None
+        if self.nonfinite == "skip":
+            found_inf = nonfinite_flags([grad for _, _, _, grads, _ in stepped for grad in grads])
+        if found_inf is not None and all(device.type == "cpu" for device in found_inf):
+            if any(found.item() for found in found_inf.values()):  # (CPU tensors: no device to sync with)
+                self._skipped += 1
+                return loss
+            found_inf = None
+        track = self.track_replacements and self._steps_taken % self.track_every == 0
+        for index, group, params, grads, buckets in stepped:
+            if buckets is None:
+                buckets = self._buckets(index, group, params)
+            self._step_group(group, grads, buckets, track, found_inf)
+        # last: a step that raised before it changed anything (a compile that failed) is not counted
+        self._steps_taken += 1
+        if found_inf is not None:
+            for device, found in found_inf.items():
+                counted = self._skipped_on_device.setdefault(device, torch.zeros((), dtype=torch.int64, device=device))
+                counted.add_(found.long())
+        return loss
+
+    def _checked_groups(self) -> list[tuple[int, dict[str, Any], list[Tensor], list[Tensor], list[_Bucket] | None]]:
+        """Each param group with a gradient: its index, parameters with a gradient, gradients and cached
+        buckets (``None``: to build), every one checked before anything changes."""
         stepped: list[tuple[int, dict[str, Any], list[Tensor], list[Tensor], list[_Bucket] | None]] = []
         for index, group in enumerate(self.param_groups):
             params = [p for p in group["params"] if p.grad is not None]
@@ -487,41 +555,43 @@ class DAmsGrad(Optimizer):
                     raise RuntimeError("DAmsGrad does not support complex parameters")
                 if g.dtype != p.dtype:  # (torch lets a parameter's grad_dtype differ)
                     raise RuntimeError(f"DAmsGrad needs each gradient in its parameter's dtype: got {g.dtype} for {p.dtype}")
+            if self.nonfinite == "raise":
+                raise_on_nonfinite(index, group)
             self._check_group(index, group)
             buckets = self._cached_buckets(index, group, params)
             if buckets is None:
                 self._check_new_buckets(index, group, params)
             stepped.append((index, group, params, grads, buckets))
+        return stepped
 
-        track = self.track_replacements and self._steps_taken % self.track_every == 0
-        for index, group, params, grads, buckets in stepped:
-            if buckets is None:
-                buckets = self._buckets(index, group, params)
-            beta1, beta2 = group["betas"]
-            hyperparameters = dict(
-                lr=_get_value(group["lr"]),
-                beta1=beta1,
-                beta2=beta2,
-                beta3=group["beta3"],
-                eps=group["eps"],
-                weight_decay=group["weight_decay"],
-                k_dof=group["k_dof"],
-                compiled=bool(group["compiled"]),
-            )
-            for bucket in buckets:
-                if track and len(bucket.counters) != len(bucket.params):
-                    bucket.counters = self._replacements.attach(bucket.params)
-                bucket_grads = grads if len(buckets) == 1 else [grads[i] for i in bucket.indices]
-                IMPLEMENTATIONS[bucket.path](
-                    bucket.params, bucket_grads, bucket.exp_avgs, bucket.exp_avg_sqs, bucket.max_exp_avg_sqs,
-                    bucket.state_steps, bucket.t_weights, **hyperparameters, workspace=bucket.workspace,
-                    replacement_counters=bucket.counters if track else None,
-                )  # fmt: skip
-                if track:  # after: a bucket whose step raised (a failed compile) counted nothing
-                    bucket.counted_steps += 1
-        # last: a step that raised before it changed anything (a compile that failed) is not counted
-        self._steps_taken += 1
-        return loss
+    def _step_group(
+        self, group: dict[str, Any], grads: list[Tensor], buckets: list[_Bucket], track: bool,
+        found_inf: dict[torch.device, Tensor] | None,
+    ) -> None:  # fmt: skip
+        """Step a param group's buckets, each on its own path."""
+        beta1, beta2 = group["betas"]
+        hyperparameters = dict(
+            lr=_get_value(group["lr"]),
+            beta1=beta1,
+            beta2=beta2,
+            beta3=group["beta3"],
+            eps=group["eps"],
+            weight_decay=group["weight_decay"],
+            k_dof=group["k_dof"],
+            compiled=bool(group["compiled"]),
+        )
+        for bucket in buckets:
+            if track and len(bucket.counters) != len(bucket.params):
+                bucket.counters = self._replacements.attach(bucket.params)
+            bucket_grads = grads if len(buckets) == 1 else [grads[i] for i in bucket.indices]
+            IMPLEMENTATIONS[bucket.path](
+                bucket.params, bucket_grads, bucket.exp_avgs, bucket.exp_avg_sqs, bucket.max_exp_avg_sqs,
+                bucket.state_steps, bucket.t_weights, **hyperparameters, workspace=bucket.workspace,
+                replacement_counters=bucket.counters if track else None,
+                found_inf=None if found_inf is None else found_inf[bucket.params[0].device],
+            )  # fmt: skip
+            if track:  # after: a bucket whose step raised (a failed compile) counted nothing
+                bucket.counted_steps += 1
 
     def _refuse_graph_capture(self) -> None:
         """Raise while a CUDA / XPU graph is being captured, as torch's optimizers do without

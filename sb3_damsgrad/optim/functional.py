@@ -158,14 +158,18 @@ def _like(param: Tensor, tensor: Tensor) -> Tensor:
     return tensor if tensor.stride() == param.stride() else torch.empty_like(param).copy_(tensor)
 
 
-def _count_replacements(counters: list[Tensor], exp_avg_sqs: list[Tensor], max_exp_avg_sqs: list[Tensor]) -> None:
-    """Add, per tensor, the number of elements whose ``v_max`` was replaced by ``v``.
+def _count_replacements(
+    counters: list[Tensor], exp_avg_sqs: list[Tensor], max_exp_avg_sqs: list[Tensor], found_inf: Tensor | None = None
+) -> None:
+    """Add, per tensor, the number of elements whose ``v_max`` was replaced by ``v`` (none where ``found_inf`` is 1).
 
     After ``v_max <- max(beta3 * v_max, v)`` an element was replaced exactly where ``v_max == v``.
     The counters are int64 tensors on the parameters' device: nothing syncs until they are read.
     """
+    keep = None if found_inf is None else found_inf.eq(0).long()
     for counter, v, v_max in zip(counters, exp_avg_sqs, max_exp_avg_sqs):
-        counter.add_(torch.count_nonzero(torch.eq(v_max, v)))
+        count = torch.count_nonzero(torch.eq(v_max, v))
+        counter.add_(count if keep is None else count * keep)
 
 
 def _increment_steps(steps: list[Tensor]) -> None:
@@ -187,7 +191,7 @@ def _t_weights_of(t_weights: list[Tensor], workspace: Workspace) -> tuple[Tensor
 
 def _t_momentum(
     grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor], t_weights: list[Tensor], workspace: Workspace,
-    *, beta1: float, eps: float, k_dof: float, compiled: bool,
+    *, beta1: float, eps: float, k_dof: float, compiled: bool, found_inf: Tensor | None = None,
 ) -> Tensor:  # fmt: skip
     """:func:`~sb3_damsgrad.optim.t_momentum.t_momentum_weights` over the workspace's cache and stack."""
     if workspace.distances is None:
@@ -195,7 +199,16 @@ def _t_momentum(
     stack, copy_back = _t_weights_of(t_weights, workspace)
     cache = workspace.distances
     one_minus_beta_w = t_momentum.t_momentum_weights(
-        grads, exp_avgs, exp_avg_sqs, stack, beta1=beta1, eps=eps, k_dof=k_dof, cache=cache, compiled=compiled
+        grads,
+        exp_avgs,
+        exp_avg_sqs,
+        stack,
+        beta1=beta1,
+        eps=eps,
+        k_dof=k_dof,
+        cache=cache,
+        compiled=compiled,
+        found_inf=found_inf,
     )
     if copy_back:
         torch._foreach_copy_(t_weights, list(stack.unbind()))
@@ -207,7 +220,10 @@ def _single_tensor_damsgrad(
     max_exp_avg_sqs: list[Tensor], state_steps: list[Tensor], t_weights: list[Tensor],
     *, lr: float, beta1: float, beta2: float, beta3: float, eps: float, weight_decay: float, k_dof: float,
     compiled: bool = False, workspace: Workspace | None = None, replacement_counters: list[Tensor] | None = None,
+    found_inf: Tensor | None = None,
 ) -> None:  # fmt: skip
+    if found_inf is not None and found_inf.item():  # (a sync on an accelerator)
+        return
     for i, param in enumerate(params):
         grad, exp_avg, exp_avg_sq, max_exp_avg_sq = grads[i], exp_avgs[i], exp_avg_sqs[i], max_exp_avg_sqs[i]
         step_t = state_steps[i]
@@ -222,7 +238,8 @@ def _single_tensor_damsgrad(
             t_weight = t_weights[i]
             d = max(grad.numel(), 1)  # as on the other paths: an empty tensor's weight stays finite
             diff = grad.to(acc_dtype) - exp_avg
-            sq_dist = diff.square_().div_(exp_avg_sq.to(acc_dtype) + eps).sum()
+            # NaN terms count as 0, as in the other paths' reduction (see t_momentum.squared_distances)
+            sq_dist = diff.square_().div_(exp_avg_sq.to(acc_dtype) + eps).nan_to_num_(nan=0.0, posinf=math.inf).sum()
             w = (k_dof + 1.0) * d / (k_dof * d + sq_dist)
             new_total = t_weight + w
             exp_avg.lerp_(grad, (w / new_total).to(exp_avg.dtype))
@@ -249,7 +266,10 @@ def _multi_tensor_damsgrad(
     max_exp_avg_sqs: list[Tensor], state_steps: list[Tensor], t_weights: list[Tensor],
     *, lr: float, beta1: float, beta2: float, beta3: float, eps: float, weight_decay: float, k_dof: float,
     compiled: bool = False, workspace: Workspace | None = None, replacement_counters: list[Tensor] | None = None,
+    found_inf: Tensor | None = None,
 ) -> None:  # fmt: skip
+    if found_inf is not None and found_inf.item():  # (a sync on an accelerator)
+        return
     # a compiled step hands a tensor lr over as it is (this function runs untraced)
     lr = lr.item() if isinstance(lr, Tensor) else lr
     if weight_decay != 0:
@@ -301,75 +321,119 @@ def _fused_damsgrad(
     max_exp_avg_sqs: list[Tensor], state_steps: list[Tensor], t_weights: list[Tensor],
     *, lr: float, beta1: float, beta2: float, beta3: float, eps: float, weight_decay: float, k_dof: float,
     compiled: bool = False, workspace: Workspace | None = None, replacement_counters: list[Tensor] | None = None,
+    found_inf: Tensor | None = None,
 ) -> None:  # fmt: skip
     lr = lr.item() if isinstance(lr, Tensor) else lr
     if workspace is None:
         workspace = damsgrad_workspace(params, exp_avgs, exp_avg_sqs, state_steps, k_dof=k_dof, fused=True)
     host_steps = cast(list[float], workspace.host_steps)
     device = params[0].device
-    numels = [p.numel() for p in params]
     # the kernel pairs elements in memory order: a gradient laid out otherwise than its parameter is copied
     if not all(g.stride() == p.stride() for g, p in zip(grads, params)):
         grads = [_like(p, g) for p, g in zip(params, grads)]
-    decayed_grads = grads
+    # with found_inf, what runs outside the kernel is masked by it on the device (the kernel skips itself)
+    skip = None if found_inf is None else found_inf.bool()
+    decayed_grads = grads if skip is None else [torch.where(skip, 0.0, g) for g in grads]
     if not math.isinf(k_dof):
         # first: where the compiled reduction fails (a compiler gone after dynamo's reset), nothing has changed
         if weight_decay != 0:
-            decayed_grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
+            decayed_grads = list(torch._foreach_add(decayed_grads, params, alpha=weight_decay))
         one_minus_beta_w = _t_momentum(
-            decayed_grads, exp_avgs, exp_avg_sqs, t_weights, workspace, beta1=beta1, eps=eps, k_dof=k_dof, compiled=compiled
-        )
+            decayed_grads, exp_avgs, exp_avg_sqs, t_weights, workspace,
+            beta1=beta1, eps=eps, k_dof=k_dof, compiled=compiled, found_inf=found_inf,
+        )  # fmt: skip
     # torch's fused AMSGrad kernel computes max(v_max, v): scaling v_max by beta3 first makes it d-AmsGrad.
     if beta3 != 1.0:
-        torch._foreach_mul_(max_exp_avg_sqs, _scalar(beta3, device))
+        decay = _scalar(beta3, device)
+        if skip is not None:
+            decay = torch.where(skip, 1.0, torch.tensor(beta3, dtype=torch.float64, device=device))
+        torch._foreach_mul_(max_exp_avg_sqs, decay)
     _increment_steps(state_steps)
+    if found_inf is not None:
+        torch._foreach_sub_(state_steps, [found_inf] * len(state_steps))
     host_steps = workspace.host_steps = [step + 1.0 for step in host_steps]
     lists = (params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, state_steps)
-    kernel = dict(amsgrad=True, beta2=beta2, weight_decay=weight_decay, eps=eps, maximize=False)
+    kernel: dict[str, Any] = dict(amsgrad=True, beta2=beta2, weight_decay=weight_decay, eps=eps, maximize=False)
+    if found_inf is not None:
+        kernel["found_inf"] = found_inf
     everything = list(range(len(params)))
     if math.isinf(k_dof):
         _fused_adam(lists, everything, lr=lr, beta1=beta1, **kernel)
+    elif skip is not None:
+        _masked_t_kernels(lists, decayed_grads, one_minus_beta_w, skip, host_steps, lr=lr, beta1=beta1, kernel=kernel)
     else:
-        alone: list[int] = []
-        if device.type == "cpu":
-            # Reading beta_w costs no device sync on the CPU. In float64: the kernel takes 1 - beta1 from
-            # it, and beta_w near 1 in float32 would round away the digits of 1 - beta_w that weigh an
-            # outlier's gradient.
-            factors = (1.0 - one_minus_beta_w.double()).tolist()
-            for i, n in enumerate(numels):
-                if factors[i] == 1.0:
-                    # w = 0 (an infinite distance), or 1 - beta_w below float64's resolution: m stays, where the
-                    # kernel's correction would be 0 / 0 and the move of m below would cancel
-                    _step_keeping_m(*(tensors[i] for tensors in lists), lr=lr, beta1=beta1, beta2=beta2, eps=eps,
-                                    weight_decay=weight_decay)  # fmt: skip
-                    alone.append(i)
-                elif n > t_momentum._CHUNK or factors[i] > _KERNEL_BETA1:
-                    # A large CPU tensor steps on its own with beta_w as the kernel's beta1, which saves a pass
-                    # over m; so does one whose 1 - beta_w is below the kernel's 1 - b, whose move of m would cancel
-                    correction = _bias_correction_ratio(factors[i], beta1, host_steps[i])
-                    _fused_adam(lists, [i], lr=lr * correction, beta1=factors[i], **kernel)
-                    alone.append(i)
-        rest = [i for i in everything if i not in alone] if alone else everything
-        if rest:
-            # The kernel applies m <- b * m + (1 - b) * g with b = _KERNEL_BETA1. Moving m beforehand
-            # to m' = m + c * (g - m), c = ((1 - beta_w) - (1 - b)) / b, makes that
-            # beta_w * m + (1 - beta_w) * g. With b close to 1, c lies in (-2^-24, 1]: m' barely
-            # extrapolates, so an outlier's g costs m only about 2^-48 |g| to cancellation (with
-            # b = beta1 = 0.9 its c would be near 1 - 1 / 0.9, and m' as large as 0.1 |g|). c is taken
-            # from 1 - beta_w, not as 1 - beta_w / b, which cancels for beta_w near 1.
-            rest_weights = one_minus_beta_w[rest] if alone else one_minus_beta_w
-            pre_weights = ((rest_weights - (1.0 - _KERNEL_BETA1)) / _KERNEL_BETA1).to(params[0].dtype).unbind()
-            torch._foreach_lerp_([exp_avgs[i] for i in rest], [decayed_grads[i] for i in rest], pre_weights)
-            # the lr's correction depends on the step count
-            by_step: dict[float, list[int]] = {}
-            for i in rest:
-                by_step.setdefault(host_steps[i], []).append(i)
-            for step, indices in by_step.items():
-                correction = _bias_correction_ratio(_KERNEL_BETA1, beta1, step)
-                _fused_adam(lists, indices, lr=lr * correction, beta1=_KERNEL_BETA1, **kernel)
-        del decayed_grads
+        _t_kernels(lists, decayed_grads, one_minus_beta_w, host_steps, lr=lr, beta1=beta1, beta2=beta2, kernel=kernel)
+    del decayed_grads
     if replacement_counters is not None:
-        _count_replacements(replacement_counters, exp_avg_sqs, max_exp_avg_sqs)
+        _count_replacements(replacement_counters, exp_avg_sqs, max_exp_avg_sqs, found_inf)
+
+
+def _t_kernels(
+    lists: tuple[list[Tensor], ...], decayed_grads: list[Tensor], one_minus_beta_w: Tensor, host_steps: list[float],
+    *, lr: float, beta1: float, beta2: float, kernel: dict[str, Any],
+) -> None:  # fmt: skip
+    """The kernel calls of the t-momentum's step: each tensor's ``m`` moves by its own ``1 - beta_w``."""
+    params, exp_avgs = lists[0], lists[2]
+    numels = [p.numel() for p in params]
+    everything = list(range(len(params)))
+    eps, weight_decay = kernel["eps"], kernel["weight_decay"]
+    alone: list[int] = []
+    if params[0].device.type == "cpu":
+        # Reading beta_w costs no device sync on the CPU. In float64: the kernel takes 1 - beta1 from
+        # it, and beta_w near 1 in float32 would round away the digits of 1 - beta_w that weigh an
+        # outlier's gradient.
+        factors = (1.0 - one_minus_beta_w.double()).tolist()
+        for i, n in enumerate(numels):
+            if factors[i] == 1.0:
+                # w = 0 (an infinite distance), or 1 - beta_w below float64's resolution: m stays, where the
+                # kernel's correction would be 0 / 0 and the move of m below would cancel
+                _step_keeping_m(*(tensors[i] for tensors in lists), lr=lr, beta1=beta1, beta2=beta2, eps=eps,
+                                weight_decay=weight_decay)  # fmt: skip
+                alone.append(i)
+            elif n > t_momentum._CHUNK or factors[i] > _KERNEL_BETA1:
+                # A large CPU tensor steps on its own with beta_w as the kernel's beta1, which saves a pass
+                # over m; so does one whose 1 - beta_w is below the kernel's 1 - b, whose move of m would cancel
+                correction = _bias_correction_ratio(factors[i], beta1, host_steps[i])
+                _fused_adam(lists, [i], lr=lr * correction, beta1=factors[i], **kernel)
+                alone.append(i)
+    rest = [i for i in everything if i not in alone] if alone else everything
+    if rest:
+        # The kernel applies m <- b * m + (1 - b) * g with b = _KERNEL_BETA1. Moving m beforehand
+        # to m' = m + c * (g - m), c = ((1 - beta_w) - (1 - b)) / b, makes that
+        # beta_w * m + (1 - beta_w) * g. With b close to 1, c lies in (-2^-24, 1]: m' barely
+        # extrapolates, so an outlier's g costs m only about 2^-48 |g| to cancellation (with
+        # b = beta1 = 0.9 its c would be near 1 - 1 / 0.9, and m' as large as 0.1 |g|). c is taken
+        # from 1 - beta_w, not as 1 - beta_w / b, which cancels for beta_w near 1.
+        rest_weights = one_minus_beta_w[rest] if alone else one_minus_beta_w
+        pre_weights = ((rest_weights - (1.0 - _KERNEL_BETA1)) / _KERNEL_BETA1).to(params[0].dtype).unbind()
+        torch._foreach_lerp_([exp_avgs[i] for i in rest], [decayed_grads[i] for i in rest], pre_weights)
+        # the lr's correction depends on the step count
+        by_step: dict[float, list[int]] = {}
+        for i in rest:
+            by_step.setdefault(host_steps[i], []).append(i)
+        for step, indices in by_step.items():
+            correction = _bias_correction_ratio(_KERNEL_BETA1, beta1, step)
+            _fused_adam(lists, indices, lr=lr * correction, beta1=_KERNEL_BETA1, **kernel)
+
+
+def _masked_t_kernels(
+    lists: tuple[list[Tensor], ...], decayed_grads: list[Tensor], one_minus_beta_w: Tensor, skip: Tensor,
+    host_steps: list[float], *, lr: float, beta1: float, kernel: dict[str, Any],
+) -> None:  # fmt: skip
+    """The t-momentum's kernel calls of a step that ``found_inf`` may skip, with no host sync: the move
+    of ``m`` is masked, and the lr's correction is computed on the device from the step counts (which
+    a skipped step leaves as they were). The host's counts of the workspace group the tensors: those
+    of one workspace step together, so a skip shifts them all alike."""
+    params, exp_avgs, state_steps = lists[0], lists[2], lists[5]
+    pre_weights = (one_minus_beta_w - (1.0 - _KERNEL_BETA1)) / _KERNEL_BETA1
+    torch._foreach_lerp_(exp_avgs, decayed_grads, torch.where(skip, 0.0, pre_weights).to(params[0].dtype).unbind())
+    by_step: dict[float, list[int]] = {}
+    for i, step in enumerate(host_steps):
+        by_step.setdefault(step, []).append(i)
+    for indices in by_step.values():
+        count = state_steps[indices[0]].double()
+        correction = (1.0 - count.new_tensor(_KERNEL_BETA1).pow(count)) / (1.0 - count.new_tensor(beta1).pow(count))
+        _fused_adam(lists, indices, lr=lr * correction, beta1=_KERNEL_BETA1, **kernel)
 
 
 def _step_keeping_m(
@@ -424,6 +488,7 @@ def damsgrad(
     compiled: bool = False,
     workspace: Workspace | None = None,
     replacement_counters: list[Tensor] | None = None,
+    found_inf: Tensor | None = None,
     lr: float | Tensor,
     beta1: float,
     beta2: float,
@@ -454,6 +519,10 @@ def damsgrad(
         (:func:`damsgrad_workspace`); ``None``: built for this step
     :param replacement_counters: per parameter, a 0-dim int64 tensor to which the number of
         elements whose ``v_max`` was replaced by ``v`` is added
+    :param found_inf: a 0-dim float32 tensor on the parameters' device, 1 to skip the step (as in
+        torch's fused kernels): every tensor stays as it was. The fused path reads it on the device
+        (no host sync; a skipped step still advances the workspace's host step counts, which then
+        only group the tensors); the others read it on the host
     :param lr: learning rate
     :param beta1: decay rate of the first momentum
     :param beta2: decay rate of the second momentum
@@ -481,5 +550,6 @@ def damsgrad(
         if counters is not None and len(kinds) > 1:
             counters = [counters[i] for i in indices]
         IMPLEMENTATIONS[path](
-            *kind_lists, **hyperparameters, compiled=compiled, workspace=workspace, replacement_counters=counters
-        )
+            *kind_lists, **hyperparameters, compiled=compiled, workspace=workspace, replacement_counters=counters,
+            found_inf=found_inf,
+        )  # fmt: skip

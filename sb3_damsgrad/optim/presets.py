@@ -20,6 +20,7 @@ from torch import Tensor
 from torch.optim.optimizer import ParamsT
 
 from sb3_damsgrad.optim.damsgrad import NO_PARAMS, DAmsGrad, validate_hyperparameters
+from sb3_damsgrad.optim.validation import validate_nonfinite
 
 __all__ = [
     "PRESETS",
@@ -242,6 +243,7 @@ def optimizer_defaults(cls: type[DAmsGrad], **kwargs: Any) -> dict[str, Any]:
     group.pop("params", None)
     for flag in ("track_replacements", "track_every"):
         group.pop(flag, None)
+    validate_nonfinite(group.pop("nonfinite", "isolate"))  # the optimizer's, not a param group's
     if group["beta3"] is None:  # the presets whose beta3 follows beta2
         group["beta3"] = _beta2(group["betas"])
     if isinstance(group["betas"], list):

@@ -13,9 +13,16 @@ from torch import Tensor
 from torch.optim.optimizer import _get_scalar_dtype
 
 from sb3_damsgrad.optim.t_momentum import accumulation_dtype, initial_t_weight
-from sb3_damsgrad.optim.validation import ADAM_ONLY_KEYS, GROUP_KEYS, PATH_KEYS, is_number, validate_hyperparameters
+from sb3_damsgrad.optim.validation import (
+    ADAM_ONLY_KEYS,
+    GROUP_KEYS,
+    PATH_KEYS,
+    is_number,
+    validate_hyperparameters,
+    validate_nonfinite,
+)
 
-__all__ = ["check_loadable", "complete_loaded", "loaded_count", "loaded_steps_taken"]
+__all__ = ["check_loadable", "complete_loaded", "loaded_count", "loaded_nonfinite", "loaded_steps_taken"]
 
 
 def loaded_count(value: Any) -> float | None:
@@ -97,6 +104,23 @@ def loaded_steps_taken(state_dict: dict[str, Any]) -> int:
     if not isinstance(steps_taken, (int, np.integer)) or isinstance(steps_taken, bool) or steps_taken < 0:
         raise RuntimeError(f"state_dict's steps_taken={steps_taken!r} must be an integer >= 0")
     return int(steps_taken)
+
+
+def loaded_nonfinite(state_dict: dict[str, Any], own: str) -> tuple[str, int]:
+    """The saved ``nonfinite`` policy and its count of skipped steps; from a state dict without them
+    (torch Adam's), the loading optimizer's policy and 0.
+
+    :param state_dict: the state dict being loaded
+    :param own: the loading optimizer's policy
+    """
+    try:
+        nonfinite = validate_nonfinite(state_dict.get("nonfinite", own))
+    except ValueError as error:
+        raise RuntimeError(f"state_dict's {error}") from None
+    skipped = state_dict.get("skipped_steps", 0)
+    if not isinstance(skipped, (int, np.integer)) or isinstance(skipped, bool) or skipped < 0:
+        raise RuntimeError(f"state_dict's skipped_steps={skipped!r} must be an integer >= 0")
+    return nonfinite, int(skipped)
 
 
 def complete_loaded(

@@ -9,6 +9,7 @@ generates). :func:`distance_cache` builds what those reuse from step to step.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import NamedTuple
@@ -145,6 +146,12 @@ def distance_cache(exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor]) -> Distanc
     )
 
 
+def _finite_or_inf(terms: Tensor) -> Tensor:
+    """``terms`` with NaN set to 0, in place: an element whose gradient (or ``m``, or ``v``) is not
+    finite drops out of its tensor's distance, which stays that of the other elements."""
+    return terms.nan_to_num_(nan=0.0, posinf=math.inf)
+
+
 def squared_distances(
     grads: list[Tensor],
     exp_avgs: list[Tensor],
@@ -154,6 +161,9 @@ def squared_distances(
     compiled: bool = False,
 ) -> Tensor:
     """``sum((g - m)^2 / (v + eps))`` of each tensor, in the accumulation dtype, as one vector.
+
+    A NaN term (a non-finite gradient element, or one whose ``m`` or ``v`` such a gradient made NaN)
+    counts as 0, so that it stays in its own element; an infinite one (an overflow) gives ``w = 0``.
 
     Small tensors are concatenated into flat buffers and reduced with one segmented sum: a handful
     of ops whatever their number. The others go through two reused scratch buffers; on the CPU chunk
@@ -175,7 +185,8 @@ def squared_distances(
         scale = torch.cat([exp_avg_sqs[i].reshape(-1) for i in small]).to(acc_dtype).add_(eps)
         diff = flat[0].sub_(flat[1])
         # unsafe: the lengths are ours and valid, and checking them reads two values back to the host
-        segment_sums = torch.segment_reduce(diff.mul_(diff).div_(scale), "sum", lengths=cache.small_lengths, unsafe=True)
+        terms = _finite_or_inf(diff.mul_(diff).div_(scale))
+        segment_sums = torch.segment_reduce(terms, "sum", lengths=cache.small_lengths, unsafe=True)
         if not chunked:
             return segment_sums
     sums = torch.empty(len(grads), dtype=acc_dtype, device=device)
@@ -232,15 +243,16 @@ def _reduce_through_scratch(
                 diff.copy_(g).sub_(m)
                 ratio.copy_(v).add_(eps)
             torch.div(diff, ratio, out=ratio)
-            parts.append(torch.dot(diff, ratio))
+            parts.append(_finite_or_inf(ratio.mul_(diff)).sum())
         sums[i] = parts[0] if len(parts) == 1 else torch.stack(parts).sum()
 
 
 def _tensor_squared_distance(g: Tensor, m: Tensor, v: Tensor, eps: float, acc_dtype: torch.dtype) -> Tensor:
     """``sum((g - m)^2 / (v + eps))`` of one tensor, computed in ``acc_dtype`` and summed in float64."""
     diff = g.to(acc_dtype) - m.to(acc_dtype)
+    terms = torch.nan_to_num(diff.square() / (v.to(acc_dtype) + eps), nan=0.0, posinf=math.inf)
     # a float64 sum: inductor's float32 sum of millions of elements is off by about 1e-6 relative
-    return (diff.square() / (v.to(acc_dtype) + eps)).sum(dtype=torch.float64).to(acc_dtype)
+    return terms.sum(dtype=torch.float64).to(acc_dtype)
 
 
 _COMPILED_DISTANCE: list[Callable[..., Tensor]] = []  # built on first use: torch.compile imports dynamo (seconds)
@@ -300,6 +312,7 @@ def t_momentum_weights(
     k_dof: float,
     cache: DistanceCache,
     compiled: bool = False,
+    found_inf: Tensor | None = None,
 ) -> Tensor:
     """Student-t weights of t-Adam for each tensor, from ``m`` and ``v`` of the previous step.
 
@@ -315,6 +328,7 @@ def t_momentum_weights(
     :param k_dof: degrees of freedom per element (finite)
     :param cache: from :func:`distance_cache` for these moments
     :param compiled: see :func:`squared_distances`
+    :param found_inf: a 0-dim tensor on the device: where it is 1, ``t_weights`` stay as they were
     :return: ``1 - beta_w`` of all tensors, as one vector in the accumulation dtype;
         ``beta_w = W_old / (W_old + w)``
     """
@@ -324,5 +338,6 @@ def t_momentum_weights(
     weights = counts * (k_dof + 1.0) / (sq_dists + counts * k_dof)
     totals = t_weights + weights
     one_minus_beta_w = weights / totals
-    t_weights.copy_(totals * beta1)
+    new_weights = totals * beta1
+    t_weights.copy_(new_weights if found_inf is None else torch.where(found_inf.bool(), t_weights, new_weights))
     return one_minus_beta_w

@@ -15,12 +15,14 @@ from sb3_damsgrad.optim.t_momentum import accumulation_dtype
 __all__ = [
     "ADAM_ONLY_KEYS",
     "GROUP_KEYS",
+    "NONFINITE_POLICIES",
     "PATH_KEYS",
     "check_k_dof_fits",
     "is_number",
     "validate_flag",
     "validate_hyperparameters",
     "validate_learning",
+    "validate_nonfinite",
     "validate_track_every",
 ]
 
@@ -28,6 +30,8 @@ __all__ = [
 GROUP_KEYS = ("lr", "betas", "beta3", "eps", "weight_decay", "k_dof")
 #: the param-group keys that choose how a group steps, not what it computes: a loaded state keeps this optimizer's
 PATH_KEYS = ("foreach", "fused", "compiled")
+#: what a step does with a non-finite gradient element (see :class:`~sb3_damsgrad.DAmsGrad`)
+NONFINITE_POLICIES = ("isolate", "skip", "raise")
 #: the param-group keys of torch.optim.Adam that DAmsGrad has no use for (checked, then dropped, on load)
 ADAM_ONLY_KEYS = ("amsgrad", "maximize", "capturable", "differentiable", "decoupled_weight_decay")
 
@@ -148,3 +152,13 @@ def validate_flag(name: str, value: Any) -> bool:
     if not isinstance(value, (bool, np.bool_)):
         raise ValueError(f"Invalid {name}={value!r}: it must be True or False")
     return bool(value)
+
+
+def validate_nonfinite(value: Any) -> str:
+    """``value``, or a ``ValueError`` naming ``nonfinite`` unless it is one of :data:`NONFINITE_POLICIES`.
+
+    :param value: the policy for non-finite gradients
+    """
+    if not isinstance(value, str) or value not in NONFINITE_POLICIES:
+        raise ValueError(f"Invalid nonfinite={value!r}: it must be one of {', '.join(map(repr, NONFINITE_POLICIES))}")
+    return value

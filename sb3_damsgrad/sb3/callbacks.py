@@ -79,7 +79,9 @@ class VmaxReplacementCallback(BaseCallback):
     - with ``diagnostics``: ``damsgrad/<name>_vmax_over_v`` and ``damsgrad/<name>_mean_update``
       (see :func:`second_momentum_diagnostics`);
     - with ``per_layer``: ``damsgrad/<name>/<parameter name>_replacement_rate`` (CSV, TensorBoard
-      and the other formats, not the stdout table, which cuts keys to 36 characters).
+      and the other formats, not the stdout table, which cuts keys to 36 characters);
+    - for an optimizer with ``nonfinite="skip"``: ``damsgrad/<name>_skipped_steps``, the steps it
+      skipped for a non-finite gradient so far.
 
     SB3 trains once more after the last environment step: that update's rates are recorded and
     dumped when training ends. If the logger dumped at that same step already (an evaluation, PPO
@@ -199,6 +201,8 @@ class VmaxReplacementCallback(BaseCallback):
         the logger's last dump, maybe: then it covers the windows dumped there too)"""
         self._last_record = self.num_timesteps
         for label, opt in self.optimizers.items():
+            if opt.nonfinite == "skip":  # the steps skipped so far for a non-finite gradient
+                self.logger.record(f"damsgrad/{label}_skipped_steps", opt.skipped_steps)
             counts = opt.replacement_counts(reset=True)
             key = f"damsgrad/{label}_replacement_rate"
             rate = self._rate_since_dump(key, sum(c.replaced for c in counts), sum(c.total for c in counts), final)
