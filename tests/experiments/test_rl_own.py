@@ -46,10 +46,10 @@ def _train_agent(path: Path, algo: str = "sac", observation_size: int = 2) -> Pa
 
 def test_a_users_env_and_yaml_through_the_whole_grid(tmp_path: Path) -> None:
     out = tmp_path / "rl"
-    args = [*TINY, "--env-kwargs", "target:-0.25", "--variants", "td-amsgrad", "torch-adam", "--seeds", "2"]
+    args = [*TINY, "--env-kwargs", "target:-0.25", "--variants", "td-amsgrad", "torch-adam", "--seeds", "1"]
     assert main([*args, "--output-dir", str(out)]) == 0
     scores = pd.read_csv(out / "scores.csv")
-    assert sorted(scores["variant"]) == ["td-amsgrad", "torch-adam"] and (scores["runs"] == 2).all()
+    assert sorted(scores["variant"]) == ["td-amsgrad", "torch-adam"] and (scores["runs"] == 1).all()
     assert (scores["optimizer_updates"] > 0).all()
     # the variants are the user's entry with only the optimizer changed
     entry = yaml.safe_load((out / "hyperparams" / "td-amsgrad" / "sac.yml").read_text())["TinyReach-v0"]

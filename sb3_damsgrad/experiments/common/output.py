@@ -31,7 +31,7 @@ def add_output_options(parser: argparse.ArgumentParser, command: str) -> None:
         "--output-dir",
         type=Path,
         default=None,
-        help=f"folder for the outputs (default: a new folder {RUNS_FOLDER}/{command}-DATE-TIME); a folder that "
+        help=f"folder for the outputs (none: a new folder {RUNS_FOLDER}/{command}-DATE-TIME); a folder that "
         "holds results already needs --overwrite",
     )
     parser.add_argument(

@@ -86,7 +86,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         help="your hyperparameter YAML, as rl_zoo3 train -conf takes it (env id -> hyperparameters), or the config.yml "
-        "of an rl_zoo3 log folder; each variant changes only its optimizer (default: rl_zoo3's tuned hyperparameters)",
+        "of an rl_zoo3 log folder; each variant changes only its optimizer (none: rl_zoo3's tuned hyperparameters)",
     )
     parser.add_argument(
         "--gym-packages", nargs="+", default=[], metavar="MODULE", help="modules to import that register your envs"

@@ -6,7 +6,7 @@ distance to a target; 16 steps an episode. ``target`` and ``observation_size`` a
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium
 import numpy as np
@@ -21,7 +21,7 @@ class TinyReach(gymnasium.Env[np.ndarray, np.ndarray]):
     :param render_mode: ``"rgb_array"`` (SB3's ``make_vec_env`` asks for it) or ``None``
     """
 
-    metadata = {"render_modes": ["rgb_array"]}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"]}
 
     def __init__(self, target: float = 0.5, observation_size: int = 2, render_mode: str | None = None) -> None:
         self.render_mode = render_mode
@@ -43,7 +43,7 @@ class TinyReach(gymnasium.Env[np.ndarray, np.ndarray]):
     def render(self) -> np.ndarray:
         """A 1 x 21 strip, white where the point is."""
         frame = np.zeros((1, 21, 3), dtype=np.uint8)
-        frame[0, int(round((self.position + 1.0) * 10.0))] = 255
+        frame[0, round((self.position + 1.0) * 10.0)] = 255
         return frame
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
