@@ -1,5 +1,14 @@
+import os
+
 import pytest
 import torch
+from hypothesis import settings
+
+#: hypothesis's example counts: "ci" (the default) is small, seeded and without deadlines;
+#: HYPOTHESIS_PROFILE=long searches longer (see tests/optim/test_properties.py)
+settings.register_profile("ci", max_examples=15, deadline=None, derandomize=True, print_blob=True)
+settings.register_profile("long", max_examples=1000, deadline=None, print_blob=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 #: every implementation path DAmsGrad offers, as constructor keywords
 PATHS = {
