@@ -179,10 +179,15 @@ def _finished(out: Path) -> list[Path]:
 
 
 def _stop_after(command: list[str], out: Path, finished: int, number: signal.Signals) -> subprocess.CompletedProcess[str]:
-    """Run the grid, and send it ``number`` once ``finished`` runs are done."""
+    """Run the grid, and send it ``number`` once ``finished`` runs are done and the next one trains."""
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while len(_finished(out)) < finished and process.poll() is None and time.monotonic() < deadline:
+    deadline = time.monotonic() + 300
+
+    def waiting() -> bool:
+        training = [log for log in out.glob("runs/**/train.log") if not (log.parent / "run.json").exists()]
+        return len(_finished(out)) < finished or not training
+
+    while waiting() and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
     process.send_signal(number)
     stdout, stderr = process.communicate(timeout=60)
