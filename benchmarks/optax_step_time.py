@@ -1,9 +1,9 @@
 """Per-step time of the optax d-AmsGrad transformations against ``optax.amsgrad``, under ``jax.jit`` on the CPU.
 
 Each contender is one jitted ``update`` plus ``optax.apply_updates`` over the same float32 MLP-shaped
-pytree (about 10M parameters by default), with the params and the optimizer state donated, as a
-training step gives them. The gradients are drawn once. After a warm-up (which compiles), every
-round times ``--steps`` steps of each contender in a freshly shuffled order, so that load from
+pytree (about 10M parameters by default), without donating buffers, as SBX's training steps run
+(``--donate`` donates the params and the optimizer state). The gradients are drawn once. After a
+warm-up (which compiles), every round times ``--steps`` steps of each contender in a freshly shuffled order, so that load from
 other processes hits all of them alike; the table gives the median time per step over rounds and
 the median over rounds of each contender's ratio to ``optax.amsgrad`` measured in the same round.
 
@@ -70,14 +70,14 @@ def mlp_params(widths: list[int], key: jax.Array) -> dict[str, dict[str, jax.Arr
     return params
 
 
-def make_step(optimizer: optax.GradientTransformation) -> Callable:
-    """One jitted training step of ``optimizer`` with the params and the state donated."""
+def make_step(optimizer: optax.GradientTransformation, donate: bool) -> Callable:
+    """One jitted training step of ``optimizer``, with the params and the state donated or not."""
 
     def step(params, state, grads):
         updates, state = optimizer.update(grads, state, params)
         return optax.apply_updates(params, updates), state
 
-    return jax.jit(step, donate_argnums=(0, 1))
+    return jax.jit(step, donate_argnums=(0, 1) if donate else ())
 
 
 def cpu_model() -> str:
@@ -96,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--donate", action="store_true", help="donate the params and the state to each step")
     parser.add_argument("--output", type=Path, help="also write the report (Markdown) here")
     args = parser.parse_args(argv)
 
@@ -106,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, build in CONTENDERS.items():
         optimizer = build()
         params = jax.tree.map(jnp.copy, params0)
-        runs[name] = [make_step(optimizer), params, optimizer.init(params)]
+        runs[name] = [make_step(optimizer, args.donate), params, optimizer.init(params)]
     for run in runs.values():
         for _ in range(args.warmup):
             run[1], run[2] = run[0](run[1], run[2], grads)
@@ -132,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         f"- jax {jax.__version__}, optax {optax.__version__}, Python {platform.python_version()}, float32, "
         f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}",
         f"- {numel:,} parameters in {len(jax.tree.leaves(params0))} leaves (MLP {args.widths}); "
-        f"{args.rounds} rounds x {args.steps} steps, interleaved",
+        f"{args.rounds} rounds x {args.steps} steps, interleaved; buffers donated: {args.donate}",
         f"- command: `python {shlex.join(['benchmarks/optax_step_time.py', *(argv if argv is not None else sys.argv[1:])])}`",
         "",
         f"| contender | median ms/step | median ratio vs {BASELINE} | ratio p25-p75 |",

@@ -6,6 +6,9 @@
 
 from __future__ import annotations
 
+import importlib
+from typing import Any
+
 try:
     import jax  # noqa: F401
     import optax  # noqa: F401
@@ -18,10 +21,15 @@ from sb3_damsgrad.optax.alias import PRESETS, amsgrad, damsgrad, plain_adam, pre
 from sb3_damsgrad.optax.replacements import ReplacementReading, replacement_counts, replacement_states, replacements_between
 from sb3_damsgrad.optax.transform import ScaleByDAmsGradState, scale_by_damsgrad
 
+#: the SBX glue, imported on first use (it imports stable-baselines3, and with it torch)
+_AGENTS = ("VmaxReplacementCallback", "agent_train_states", "swap_entropy_optimizer")
+
 __all__ = [
     "PRESETS",
     "ReplacementReading",
     "ScaleByDAmsGradState",
+    "VmaxReplacementCallback",
+    "agent_train_states",
     "amsgrad",
     "damsgrad",
     "plain_adam",
@@ -30,7 +38,16 @@ __all__ = [
     "replacement_states",
     "replacements_between",
     "scale_by_damsgrad",
+    "swap_entropy_optimizer",
     "t_adam",
     "t_amsgrad",
     "td_amsgrad",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _AGENTS:
+        raise AttributeError(f"module 'sb3_damsgrad.optax' has no attribute {name!r}")
+    value = getattr(importlib.import_module("sb3_damsgrad.optax.agents"), name)
+    globals()[name] = value
+    return value

@@ -183,11 +183,11 @@ def _t_weights(updates: Any, mu: Any, nu: Any, t_weight: Any, *, b1: Any, eps: A
     def leaf(g: jax.Array, m: jax.Array, v: jax.Array, total: jax.Array) -> tuple[jax.Array, jax.Array]:
         acc, dtype = total.dtype, m.dtype
         d = max(g.size, 1)  # an empty leaf's weight counts as a 1-element leaf's: it stays finite
-        # m - g (squared, the same number as g - m), and eps through a barrier: XLA then shares neither g - m
-        # nor the broadcast eps with the update's loops, where it would write them out to memory for the
-        # reduction (an extra pass over memory each)
+        # m - g (squared, the same number as g - m), and eps through a barrier with g: XLA then shares neither
+        # g - m nor a broadcast eps with the update's loops or another leaf's reduction, where it would write
+        # them out to memory for the reduction (an extra pass over memory each)
         diff = m.astype(acc) - g.astype(acc)
-        own_eps = jax.lax.optimization_barrier(jnp.asarray(eps).astype(acc))
+        _, own_eps = jax.lax.optimization_barrier((g, jnp.asarray(eps).astype(acc)))
         sq_dist = jnp.sum(diff * diff / (v.astype(acc) + own_eps))
         if isinstance(k_dof, (int, float)):
             numerator, offset = (k_dof + 1.0) * d, k_dof * d
@@ -207,21 +207,23 @@ def _t_weights(updates: Any, mu: Any, nu: Any, t_weight: Any, *, b1: Any, eps: A
 def _first_momentum(updates: Any, state: ScaleByDAmsGradState, *, b1: Any, eps: Any, k_dof: Any) -> tuple[Any, Any]:
     """The new ``m`` and ``W`` of every leaf. A traced ``k_dof`` picks its branch at run time (``lax.cond``):
     ``k_dof = inf`` skips the reduction there too."""
+    one_minus_b1 = 1 - b1 if isinstance(b1, (int, float)) else 1 - jnp.asarray(b1)
 
     def plain(_: Any) -> tuple[Any, Any]:
-        weights = jax.tree.map(lambda m: (1 - jnp.asarray(b1)).astype(m.dtype), state.mu)
-        return weights, state.t_weight
+        return jax.tree.map(lambda m: jnp.asarray(one_minus_b1).astype(m.dtype), state.mu), state.t_weight
 
     def student(_: Any) -> tuple[Any, Any]:
         return _t_weights(updates, state.mu, state.nu, state.t_weight, b1=b1, eps=eps, k_dof=k_dof)
 
     number = concrete(k_dof)
+    if number is not None and math.isinf(number):
+        weight = one_minus_b1 if isinstance(one_minus_b1, (int, float)) else None
+        mu = jax.tree.map(
+            lambda g, m: _lerp(m, g, one_minus_b1.astype(m.dtype) if weight is None else weight), updates, state.mu
+        )
+        return mu, state.t_weight
     if number is None:
         weights, t_weight = jax.lax.cond(jnp.isinf(k_dof), plain, student, None)
-    elif math.isinf(number):
-        mu = jax.tree.map(lambda g, m: _lerp(m, g, 1 - b1 if isinstance(b1, (int, float)) else (1 - b1).astype(m.dtype)),
-                          updates, state.mu)  # fmt: skip
-        return mu, state.t_weight
     else:
         weights, t_weight = student(None)
     return jax.tree.map(lambda g, m, weight: _lerp(m, g, weight), updates, state.mu, weights), t_weight
