@@ -24,6 +24,7 @@ def run_example(name: str, directory: Path, steps: int, *args: str) -> str:
 
 def test_every_example_has_a_test() -> None:
     tested = {"sb3_quickstart.py", "swap_adam_agent.py", "rl_zoo.py", "plot_replacement_rate.py"}
+    tested.add("sbx_quickstart.py")  # tested in tests/optax/test_example.py (it needs the [jax] extra)
     assert {path.name for path in EXAMPLES.glob("*.py")} == tested
 
 
