@@ -221,3 +221,20 @@ def test_a_grid_stopped_by_a_signal_keeps_its_finished_runs_and_resumes(tmp_path
     runs = pd.read_csv(out / "runs.csv")
     assert sorted(runs["seed"]) == [0, 1, 2]
     assert not list(out.glob("runs/**/INTERRUPTED"))
+
+
+def test_a_stopped_grid_in_a_new_folder_names_it_to_resume(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from sb3_damsgrad.experiments.rl import cli, grid
+
+    def stopped(runs: list[grid.Run], config: grid.RunConfig, **kwargs: object) -> None:
+        raise grid.GridInterrupted(1, len(runs))
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(cli, "run_all", stopped)
+    assert main([*TINY, "--variants", "td-amsgrad", "--seeds", "3"]) == 130
+    captured = capsys.readouterr()
+    folder = next((tmp_path / "runs").iterdir()).relative_to(tmp_path)
+    assert f"writing to {folder}" in captured.out and folder.name.startswith("rl-")
+    assert captured.err == f"interrupted after 1 of 3 runs; run the same command again with --output-dir {folder} to resume\n"

@@ -249,6 +249,9 @@ def main(args: argparse.Namespace) -> int:
         config = check_options(args, config, runs)
         check_resumable(runs, config)
         saved = saved_results(runs, config) if args.report_only else None
+        starts = None
+        if saved is not None and config.trained_agent is not None:
+            starts = pd.read_csv(config.output_dir / "start_scores.csv", float_precision="round_trip")
     except (ValueError, FileNotFoundError) as error:
         print(f"sb3-damsgrad rl: error: {error}", file=sys.stderr)
         return 2
@@ -257,11 +260,8 @@ def main(args: argparse.Namespace) -> int:
     if args.output_dir is None:  # the report quotes the command that writes to this folder again
         args.output_dir = output_dir
         resume = f"run the same command again with --output-dir {output_dir} to resume"
-    starts = None
     if saved is not None:
         infos, results = saved[0], saved[1:]
-        if config.trained_agent is not None:
-            starts = pd.read_csv(config.output_dir / "start_scores.csv", float_precision="round_trip")
     else:
         config.output_dir.mkdir(parents=True, exist_ok=True)
         backend = None

@@ -263,6 +263,8 @@ class RunInterrupted(Exception):
 
 #: set while the grid stops: the runs end, and no queued run starts
 _stopping = threading.Event()
+#: set while this process handles SIGINT and SIGTERM (:func:`stop_on_signals`)
+_handling = threading.Event()
 #: the rl_zoo3 processes running in this process, each the leader of its own process group
 _processes: set[subprocess.Popen[bytes]] = set()
 _processes_lock = threading.Lock()
@@ -275,8 +277,8 @@ def _end_processes() -> None:
         for process in _processes:
             try:
                 os.killpg(process.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
+            except (ProcessLookupError, PermissionError):  # ended already, or not a group of its own
+                process.terminate()
 
 
 @contextmanager
@@ -285,7 +287,9 @@ def stop_on_signals() -> Iterator[None]:
     no queued run starts, and a ``KeyboardInterrupt`` reaches the caller once the runs have ended.
 
     The runs train in process groups of their own, so that a Ctrl-C reaches this process alone
-    (rl_zoo3 would take it as the end of training and save the model as if finished).
+    (rl_zoo3 would take it as the end of training and save the model as if finished). On a dask
+    cluster the runs of the workers are not this process's: a Ctrl-C in the terminal reaches them in
+    their workers' group, and a run that saved fewer steps than asked for is not counted (:func:`execute`).
     """
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -297,10 +301,12 @@ def stop_on_signals() -> Iterator[None]:
         raise KeyboardInterrupt
 
     _stopping.clear()
+    _handling.set()
     previous = {number: signal.signal(number, stop) for number in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
+        _handling.clear()
         for number, handler in previous.items():
             signal.signal(number, handler)
 
@@ -308,7 +314,10 @@ def stop_on_signals() -> Iterator[None]:
 def _train(args: list[str], folder: Path) -> int:
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     with open(folder / "train.log", "w") as log:
-        process = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        # a group of its own where this process ends it on a stop; a dask worker's runs stay in the
+        # worker's group, which a Ctrl-C in the terminal reaches
+        own_group = _handling.is_set()
+        process = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=own_group)
         with _processes_lock:
             _processes.add(process)
         try:
