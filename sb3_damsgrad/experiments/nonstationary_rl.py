@@ -449,7 +449,8 @@ def phase_report(out: Path, reps: int = 2000) -> str:
     seeds = schedules.groupby("variant", sort=False)["seed"].nunique()
     text = (
         "# Per-phase report\n\n"
-        f"Written by `python -m sb3_damsgrad.experiments.nonstationary_rl {out.name}` from the runs of `report.md`: "
+        "Written by `python -m sb3_damsgrad.experiments.nonstationary_rl FOLDER` (and by `sb3-damsgrad rl`) from the runs of "
+        f"`report.md` in this folder: "
         f"{len(schedules)} finished runs ({', '.join(f'{v}: {n}' for v, n in seeds.items())} seeds). "
         f"Switches after environment steps {json.loads(schedules['switches'].iloc[0])}; "
         + "; ".join(
