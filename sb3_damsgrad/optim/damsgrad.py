@@ -23,19 +23,18 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any, cast
 
 import torch
 from torch import Tensor
-from torch.optim.optimizer import Optimizer, ParamsT, _get_scalar_dtype, _get_value
+from torch.optim.optimizer import Optimizer, ParamsT, _get_value
 
 from sb3_damsgrad.optim import functional, t_momentum
-from sb3_damsgrad.optim.functional import IMPLEMENTATIONS, Workspace, damsgrad_workspace
+from sb3_damsgrad.optim.buckets import Bucket, build_bucket
+from sb3_damsgrad.optim.functional import IMPLEMENTATIONS
 from sb3_damsgrad.optim.nonfinite import nonfinite_flags, raise_on_nonfinite
 from sb3_damsgrad.optim.replacements import ReplacementCount, ReplacementCounters
 from sb3_damsgrad.optim.state_dict import check_loadable, complete_loaded, loaded_nonfinite, loaded_steps_taken
-from sb3_damsgrad.optim.t_momentum import initial_t_weight
 from sb3_damsgrad.optim.validation import (
     PATH_KEYS,
     check_k_dof_fits,
@@ -70,39 +69,6 @@ class _NoParams:
 NO_PARAMS: Any = _NoParams()
 
 
-@dataclass
-class _Bucket:
-    """The tensors of one param group on one device and dtype that take part in a step, kept between
-    steps while the group's parameters with a gradient and their state stay the same."""
-
-    path: str
-    indices: list[int]  # positions in the group's list of parameters with a gradient
-    params: list[Tensor]
-    states: list[dict[str, Any]]  # each parameter's entry of optimizer.state, holding the tensors below
-    exp_avgs: list[Tensor]
-    exp_avg_sqs: list[Tensor]
-    max_exp_avg_sqs: list[Tensor]
-    state_steps: list[Tensor]
-    t_weights: list[Tensor]  # the rows of workspace.t_weight_stack: each parameter's state["t_weight"]
-    workspace: Workspace
-    counters: list[Tensor] = field(default_factory=list)
-    counted_steps: int = 0
-
-    def holds(self, state: dict[Tensor, dict[str, Any]]) -> bool:
-        """Whether the bucket still holds the optimizer's state tensors (a user may clear or replace them)."""
-        for p, own, *tensors in zip(
-            self.params, self.states, self.exp_avgs, self.exp_avg_sqs, self.max_exp_avg_sqs, self.state_steps, self.t_weights
-        ):
-            if id(state.get(p)) != id(own):  # (not `is`: mypy would narrow the state to Optional)
-                return False
-            if any(own.get(key) is not tensor for key, tensor in zip(_STATE_KEYS, tensors)):
-                return False
-        return True
-
-
-_STATE_KEYS = ("exp_avg", "exp_avg_sq", "max_exp_avg_sq", "step", "t_weight")
-
-
 class DAmsGrad(Optimizer):
     """d-AmsGrad (Kobayashi), optionally with t-Adam's Student-t first momentum (td-AmsGrad).
 
@@ -117,8 +83,8 @@ class DAmsGrad(Optimizer):
     :param betas: decay rates ``(beta1, beta2)`` of the first and second momentum, each in [0, 1)
     :param beta3: decay rate of the maximum second momentum, in [0, 1]
     :param eps: term added to the denominator, and to ``v`` in t-Adam's distance; with ``eps = 0`` an
-        element whose ``v`` is 0 gives 0 / 0 (NaN), as in torch's Adam, and with a finite ``k_dof`` that
-        NaN reaches its whole tensor's weight
+        element whose ``v`` is 0 gives 0 / 0 (NaN) in its update, as in torch's Adam (t-Adam's distance
+        leaves such a term out, as it leaves out every NaN term)
     :param weight_decay: L2 penalty added to the gradient (as ``torch.optim.Adam``'s ``weight_decay``)
     :param k_dof: degrees of freedom per element of t-Adam's Student-t momentum; ``math.inf`` gives
         the usual exponential moving average
@@ -198,7 +164,7 @@ class DAmsGrad(Optimizer):
         self._skipped_on_device: dict[torch.device, Tensor] = {}
         self._steps_taken = 0
         self._validated: dict[int, tuple[Any, ...]] = {}
-        self._cache: dict[int, tuple[tuple[Any, ...], list[_Bucket]]] = {}
+        self._cache: dict[int, tuple[tuple[Any, ...], list[Bucket]]] = {}
         self._replacements = ReplacementCounters()
         super().__init__(params, defaults)
 
@@ -377,7 +343,7 @@ class DAmsGrad(Optimizer):
         # laid out anew (channels_last) needs its moments laid out as it is, for the fused kernel
         return (group["foreach"], group["fused"], group["compiled"], group["k_dof"], *((id(p), p.stride()) for p in params))
 
-    def _cached_buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[_Bucket] | None:
+    def _cached_buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[Bucket] | None:
         """The group's buckets of the previous step, if they still serve these parameters and state."""
         cached = self._cache.get(index)
         if cached is not None and cached[0] == self._cache_key(group, params):
@@ -385,7 +351,7 @@ class DAmsGrad(Optimizer):
                 return cached[1]
         return None
 
-    def _buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[_Bucket]:
+    def _buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[Bucket]:
         """The group's parameters with a gradient, by device and dtype, with their state (built anew)."""
         cached = self._cache.get(index)
         if cached is not None:
@@ -404,45 +370,8 @@ class DAmsGrad(Optimizer):
             by_kind.setdefault((p.device, p.dtype), []).append(i)
         return by_kind
 
-    def _new_bucket(self, group: dict[str, Any], params: list[Tensor], indices: list[int]) -> _Bucket:
-        path = self._path(group, params)
-        fused = path == "fused"  # step has refused what fused=True cannot take
-        step_dtype = _get_scalar_dtype(is_fused=fused)
-        # torch's fused kernel reads `step` on the parameter's device; the other paths read it on the host
-        step_device = params[0].device if fused else torch.device("cpu")
-        for p in params:
-            state = self.state[p]
-            if len(state) == 0:
-                state["step"] = torch.zeros((), dtype=step_dtype)
-                for key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq"):
-                    state[key] = torch.zeros_like(p, memory_format=torch.preserve_format)
-                state["t_weight"] = initial_t_weight(p, group["betas"][0])
-            if state["step"].device != step_device or state["step"].dtype != step_dtype:
-                state["step"] = state["step"].to(device=step_device, dtype=step_dtype)
-            if fused:  # the kernel pairs elements in memory order
-                for key in ("exp_avg", "exp_avg_sq", "max_exp_avg_sq"):
-                    state[key] = functional._like(p, state[key])
-        states = [self.state[p] for p in params]
-        lists = {key: [s[key] for s in states] for key in _STATE_KEYS}
-        # one vector of every W (taken into the accumulation dtype, whatever a user or a load set): its rows are the state's
-        workspace = damsgrad_workspace(
-            params, lists["exp_avg"], lists["exp_avg_sq"], lists["step"], lists["t_weight"], k_dof=group["k_dof"], fused=fused
-        )
-        stack = cast(Tensor, workspace.t_weight_stack)
-        for s, row in zip(states, stack.unbind()):
-            s["t_weight"] = row
-        return _Bucket(
-            path=path,
-            indices=indices,
-            params=params,
-            states=states,
-            exp_avgs=lists["exp_avg"],
-            exp_avg_sqs=lists["exp_avg_sq"],
-            max_exp_avg_sqs=lists["max_exp_avg_sq"],
-            state_steps=lists["step"],
-            t_weights=[s["t_weight"] for s in states],
-            workspace=workspace,
-        )
+    def _new_bucket(self, group: dict[str, Any], params: list[Tensor], indices: list[int]) -> Bucket:
+        return build_bucket(self.state, group, params, indices, self._path(group, params))
 
     def state_dict(self) -> dict[str, Any]:
         """torch's state dict, plus ``steps_taken``: the number of steps, which sets the steps that
@@ -539,10 +468,10 @@ class DAmsGrad(Optimizer):
                 counted.add_(found.long())
         return loss
 
-    def _checked_groups(self) -> list[tuple[int, dict[str, Any], list[Tensor], list[Tensor], list[_Bucket] | None]]:
+    def _checked_groups(self) -> list[tuple[int, dict[str, Any], list[Tensor], list[Tensor], list[Bucket] | None]]:
         """Each param group with a gradient: its index, parameters with a gradient, gradients and cached
         buckets (``None``: to build), every one checked before anything changes."""
-        stepped: list[tuple[int, dict[str, Any], list[Tensor], list[Tensor], list[_Bucket] | None]] = []
+        stepped: list[tuple[int, dict[str, Any], list[Tensor], list[Tensor], list[Bucket] | None]] = []
         for index, group in enumerate(self.param_groups):
             params = [p for p in group["params"] if p.grad is not None]
             if not params:
@@ -565,7 +494,7 @@ class DAmsGrad(Optimizer):
         return stepped
 
     def _step_group(
-        self, group: dict[str, Any], grads: list[Tensor], buckets: list[_Bucket], track: bool,
+        self, group: dict[str, Any], grads: list[Tensor], buckets: list[Bucket], track: bool,
         found_inf: dict[torch.device, Tensor] | None,
     ) -> None:  # fmt: skip
         """Step a param group's buckets, each on its own path."""
@@ -608,7 +537,7 @@ class DAmsGrad(Optimizer):
                 )
 
     # ------------------------------------------------------------------ replacement diagnostics
-    def _flush_counted(self, buckets: list[_Bucket]) -> None:
+    def _flush_counted(self, buckets: list[Bucket]) -> None:
         """Move the count of tracked steps of cached buckets into the per-parameter element totals."""
         for bucket in buckets:
             if bucket.counted_steps:  # (a bucket never counted may have no counters at all)

@@ -242,7 +242,7 @@ def _single_tensor_damsgrad(
             sq_dist = diff.square_().div_(exp_avg_sq.to(acc_dtype) + eps).nan_to_num_(nan=0.0, posinf=math.inf).sum()
             w = (k_dof + 1.0) * d / (k_dof * d + sq_dist)
             new_total = t_weight + w
-            exp_avg.lerp_(grad, (w / new_total).to(exp_avg.dtype))
+            exp_avg.lerp_(grad, (w / new_total).nan_to_num_(nan=0.0).to(exp_avg.dtype))  # (0 / 0: see t_momentum_weights)
             t_weight.copy_(new_total * beta1)
         exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
         if beta3 != 1.0:

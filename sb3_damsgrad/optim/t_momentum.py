@@ -35,6 +35,8 @@ _CHUNK = 1 << 16
 _BATCHED = 1 << 12
 #: the devices torch.segment_reduce has kernels for
 _SEGMENT_REDUCE_DEVICES = ("cpu", "cuda", "xpu")
+#: the devices whose large tensors' distances are read on the host, to reduce a NaN one again (no device to sync with)
+_SUMS_READ_ON_HOST = ("cpu",)
 #: the half-precision dtypes, whose foreach ops round a Python scalar and whose t-momentum accumulates in float32
 HALF_DTYPES = (torch.float16, torch.bfloat16)
 
@@ -222,29 +224,54 @@ def _reduce_through_scratch(
     eps: float,
 ) -> None:
     """Write ``sum((g - m)^2 / (v + eps))`` of the tensors at ``chunked`` into ``sums``, chunk by chunk
-    through the cache's two scratch buffers (see :func:`squared_distances`)."""
-    acc_dtype, chunk = sums.dtype, cache.chunk
+    through the cache's two scratch buffers (see :func:`squared_distances`).
+
+    On the devices of :data:`_SUMS_READ_ON_HOST` each chunk is one dot product, and a tensor whose
+    sum is NaN is reduced again with its NaN terms as 0 (reading the sum costs no sync there);
+    elsewhere every chunk sets its NaN terms to 0 before its sum.
+    """
     views = dict(zip(cache.chunked, cache.chunk_views))
+    on_host = sums.device.type in _SUMS_READ_ON_HOST
     for i in chunked:
         m_chunks, v_chunks, diffs, ratios = views[i]
-        g_chunks = grads[i].reshape(-1).split(chunk)
-        if m_chunks is None:
-            m_chunks = exp_avgs[i].reshape(-1).split(chunk)
-        if v_chunks is None:
-            v_chunks = exp_avg_sqs[i].reshape(-1).split(chunk)
-        parts = []
-        # out= would compute in the tensors' own dtype, where float16 rounds the default eps to 0
-        exact_dtype = m_chunks[0].dtype == acc_dtype
-        for g, m, v, diff, ratio in zip(g_chunks, m_chunks, v_chunks, diffs, ratios):
-            if exact_dtype:
-                torch.sub(g, m, out=diff)
-                torch.add(v, eps, out=ratio)
-            else:
-                diff.copy_(g).sub_(m)
-                ratio.copy_(v).add_(eps)
-            torch.div(diff, ratio, out=ratio)
-            parts.append(_finite_or_inf(ratio.mul_(diff)).sum())
-        sums[i] = parts[0] if len(parts) == 1 else torch.stack(parts).sum()
+        chunks = (
+            grads[i].reshape(-1).split(cache.chunk),
+            m_chunks or exp_avgs[i].reshape(-1).split(cache.chunk),
+            v_chunks or exp_avg_sqs[i].reshape(-1).split(cache.chunk),
+            diffs,
+            ratios,
+        )
+        total = _chunked_sum(*chunks, eps=eps, leave_out_nan=not on_host)
+        if on_host and math.isnan(total.item()):  # a non-finite element: rare, so reduced again
+            total = _chunked_sum(*chunks, eps=eps, leave_out_nan=True)
+        sums[i] = total
+
+
+def _chunked_sum(
+    g_chunks: Sequence[Tensor],
+    m_chunks: Sequence[Tensor],
+    v_chunks: Sequence[Tensor],
+    diffs: list[Tensor],
+    ratios: list[Tensor],
+    *,
+    eps: float,
+    leave_out_nan: bool,
+) -> Tensor:
+    """``sum((g - m)^2 / (v + eps))`` over the chunks, computed in the scratch buffers' chunks;
+    with ``leave_out_nan``, NaN terms count as 0."""
+    parts = []
+    # out= would compute in the tensors' own dtype, where float16 rounds the default eps to 0
+    exact_dtype = m_chunks[0].dtype == diffs[0].dtype
+    for g, m, v, diff, ratio in zip(g_chunks, m_chunks, v_chunks, diffs, ratios):
+        if exact_dtype:
+            torch.sub(g, m, out=diff)
+            torch.add(v, eps, out=ratio)
+        else:
+            diff.copy_(g).sub_(m)
+            ratio.copy_(v).add_(eps)
+        torch.div(diff, ratio, out=ratio)
+        parts.append(_finite_or_inf(ratio.mul_(diff)).sum() if leave_out_nan else torch.dot(diff, ratio))
+    return parts[0] if len(parts) == 1 else torch.stack(parts).sum()
 
 
 def _tensor_squared_distance(g: Tensor, m: Tensor, v: Tensor, eps: float, acc_dtype: torch.dtype) -> Tensor:
@@ -337,7 +364,8 @@ def t_momentum_weights(
     counts = cache.counts
     weights = counts * (k_dof + 1.0) / (sq_dists + counts * k_dof)
     totals = t_weights + weights
-    one_minus_beta_w = weights / totals
+    # 0 / 0 where W = 0 (beta1 = 0) meets w = 0 (an infinite distance): m stays, as for any w = 0
+    one_minus_beta_w = (weights / totals).nan_to_num_(nan=0.0)
     new_weights = totals * beta1
     t_weights.copy_(new_weights if found_inf is None else torch.where(found_inf.bool(), t_weights, new_weights))
     return one_minus_beta_w

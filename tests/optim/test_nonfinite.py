@@ -114,8 +114,10 @@ def test_the_fused_path_skips_on_the_device_without_reading_anything_back(
 
     from sb3_damsgrad.optim import t_momentum
 
-    # (the CPU's check of its denormal mode reads a CPU number; on other devices it is not made)
+    # the CPU's check of its denormal mode, and of a large tensor's NaN distance, read CPU numbers;
+    # on other devices neither is made
     monkeypatch.setattr(t_momentum, "denormals_as_zero", lambda device: contextlib.nullcontext())
+    monkeypatch.setattr(t_momentum, "_SUMS_READ_ON_HOST", ())
 
     generator = torch.Generator().manual_seed(0)
     params = [torch.randn(s, generator=generator) for s in SHAPES]
@@ -200,3 +202,14 @@ def test_nonfinite_and_its_count_are_saved_loaded_pickled_and_copied() -> None:
     with pytest.raises(RuntimeError, match="nonfinite='ignore'"):
         loaded.load_state_dict(bad)
     assert loaded.nonfinite == "skip"
+
+
+def test_an_infinite_gradient_at_beta1_zero_stays_in_its_element(path: str) -> None:
+    """At ``beta1 = 0`` ``W`` is 0, and an infinite distance gives ``w = 0``: ``beta_w`` is 0 / 0,
+    which must keep ``m`` (as for any ``w = 0``), not turn the whole tensor NaN (found by hypothesis)."""
+    p = torch.tensor([0.5, -0.5], dtype=torch.float64)
+    optimizer = DAmsGrad([p], lr=0.0625, betas=(0.0, 0.5), beta3=0.0, eps=5e-4, k_dof=1.0, **PATHS[path])
+    p.grad = torch.tensor([math.inf, 0.07], dtype=torch.float64)
+    optimizer.step()
+    assert torch.isfinite(p[1]) and torch.isfinite(optimizer.state[p]["exp_avg"][1])
+    assert math.isfinite(optimizer.state[p]["t_weight"].item())

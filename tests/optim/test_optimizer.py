@@ -451,7 +451,7 @@ def test_half_precision_t_momentum_agrees_on_every_path(path: str) -> None:
 def test_half_precision_reduction_adds_eps_in_float32(path: str, dtype: torch.dtype, chunking: str) -> None:
     """The default eps = 1e-8 is 0 in float16: the t-momentum's ``(g - m)^2 / (v + eps)`` must take it
     in float32, or an element with ``g = m = v = 0`` gives 0 / 0 and turns the whole tensor's ``m`` to
-    NaN (it did for tensors reduced through the scratch buffers, above 4096 elements)."""
+    NaN (the tensors reduced through the scratch buffers, above 4096 elements, take that route)."""
     n = 6000
     p = torch.zeros(n, dtype=dtype)
     reference = torch.zeros(n, dtype=torch.float32)
@@ -566,7 +566,7 @@ def _trained(optimizer_class: type[torch.optim.Optimizer], **kwargs) -> tuple[to
         (lambda: _trained(torch.optim.SGD, momentum=0.9)[1].state_dict(), "lacks"),
         (lambda: _trained(torch.optim.Adam, maximize=True)[1].state_dict(), "maximize"),
         (lambda: _trained(torch.optim.AdamW, weight_decay=0.5)[1].state_dict(), "decoupled"),
-        (lambda: _trained(torch.optim.NAdam)[1].state_dict(), "neither beta3 nor amsgrad"),  # it loaded silently
+        (lambda: _trained(torch.optim.NAdam)[1].state_dict(), "neither beta3 nor amsgrad"),
         (lambda: _trained(torch.optim.RAdam)[1].state_dict(), "neither beta3 nor amsgrad"),
         (lambda: _with(_trained(DAmsGrad)[1].state_dict(), beta3=2.0), "beta3"),
         (lambda: {**_trained(DAmsGrad)[1].state_dict(), "state": {0: {"step": torch.tensor(2.0)}}}, "lacks"),
@@ -667,9 +667,9 @@ def test_an_outlier_costs_every_path_the_same_precision(
 ) -> None:
     """After a gradient 10^4 or 10^8 times the usual, t-Adam's momentum barely moves; each path's ``m``
     stays as close to a float64 loop as its dtype allows. The fused path's move of ``m`` before the
-    kernel once lost a factor 100 here to cancellation at 10^4, and 10^5 at 10^8 (from computing its
-    weight as 1 - beta_w / b in float32, and b = 1 - 2^-16); chunked, a tensor of more than 4 elements
-    runs its own kernel call with beta_w as the kernel's beta1, in float64."""
+    kernel would lose a factor 100 here to cancellation at 10^4, and 10^5 at 10^8, with its weight
+    computed as 1 - beta_w / b in float32, or with b = 1 - 2^-16; chunked, a tensor of more than 4
+    elements runs its own kernel call with beta_w as the kernel's beta1, in float64."""
     generator = torch.Generator().manual_seed(0)
     grads = [torch.randn(256, generator=generator) * 0.1 + 1.0 for _ in range(60)]
     grads[40] = grads[40] * outlier
@@ -765,7 +765,7 @@ def test_a_state_dict_of_other_shapes_is_refused_before_anything_is_loaded() -> 
 @pytest.mark.parametrize("cls", [PlainAdam, TAdam])
 def test_adam_presets_follow_each_groups_beta2(cls: type[DAmsGrad]) -> None:
     """beta3 = beta2 per param group: in the constructor, in add_param_group and on loading a torch
-    Adam state dict (it was fixed once from the constructor's betas, so a group's own beta2 was not Adam)."""
+    Adam state dict (not once from the constructor's betas: a group's own beta2 is its Adam)."""
     a, b, c = torch.zeros(2), torch.zeros(2), torch.zeros(2)
     optimizer = cls([dict(params=[a], betas=(0.9, 0.9)), dict(params=[b])], lr=0.1)
     optimizer.add_param_group(dict(params=[c], betas=(0.5, 0.5)))
@@ -827,7 +827,7 @@ def test_betas_edited_in_place_are_checked_again(path: str) -> None:
 
 def test_beta1_edited_to_zero_and_back_follows_the_reference(path: str, chunking: str) -> None:
     """At ``beta1 = 0`` the t-momentum still weighs ``m`` by the ``W`` of earlier steps, and ``W``
-    becomes 0; the fused path had taken ``m = g`` there and left ``W`` as it was."""
+    becomes 0 (the fused path must not take ``m = g`` there, nor leave ``W`` as it was)."""
     init = [np.random.default_rng(i).normal(size=s) for i, s in enumerate(SHAPES)]
     params = [torch.tensor(x, dtype=torch.float64) for x in init]
     optimizer = DAmsGrad(params, lr=1e-2, eps=1e-6, k_dof=1.0, **PATHS[path])
@@ -869,7 +869,7 @@ def test_half_precision_keeps_the_t_weight_in_float32(path: str, dtype: torch.dt
     copy_.load_state_dict(optimizer.state_dict())  # torch casts a loaded state to the parameter's dtype
     for p, q in zip(params, copy_.param_groups[0]["params"]):
         assert torch.equal(copy_.state[q]["t_weight"], optimizer.state[p]["t_weight"])
-    older = optimizer.state_dict()  # as saved before: W in the parameter's dtype
+    older = optimizer.state_dict()  # W in the parameter's dtype, as a user may set it
     older["state"] = {k: {**v, "t_weight": v["t_weight"].to(dtype)} for k, v in older["state"].items()}
     copy_.load_state_dict(older)
     for p, q in zip(params, copy_.param_groups[0]["params"]):
@@ -878,8 +878,8 @@ def test_half_precision_keeps_the_t_weight_in_float32(path: str, dtype: torch.dt
 
 
 def test_half_precision_t_weight_starts_and_stays_in_float32() -> None:
-    """``W_0 = 999`` at ``beta1 = 0.999`` is 1000 in bfloat16; a W in the parameter's dtype (a copy
-    of an older optimizer) is taken into float32 at the next step."""
+    """``W_0 = 999`` at ``beta1 = 0.999`` is 1000 in bfloat16; a W in the parameter's dtype (as a user
+    may set it) is taken into float32 at the next step."""
     p, q = torch.zeros(4, dtype=torch.bfloat16), torch.zeros(4)
     optimizer = DAmsGrad([p], lr=1e-3, betas=(0.999, 0.999), k_dof=1.0, foreach=True)
     reference = DAmsGrad([q], lr=1e-3, betas=(0.999, 0.999), k_dof=1.0, foreach=True)
@@ -952,7 +952,7 @@ def test_named_parameters_are_taken_on_every_path(path: str) -> None:
 @pytest.mark.parametrize("key", ["amsgrad", "maximize", "capturable", "differentiable", "decoupled_weight_decay"])
 def test_a_param_group_with_an_adam_only_key_is_refused(key: str) -> None:
     """The constructor refuses these keywords; a param group holding one is refused by name too
-    (it was ignored, and the optimizer then refused its own state dict)."""
+    (ignored, it would make the optimizer refuse its own state dict)."""
     p = torch.zeros(3, requires_grad=True)
     with pytest.raises(ValueError, match=key):
         DAmsGrad([dict(params=[p], **{key: True})])
@@ -960,7 +960,7 @@ def test_a_param_group_with_an_adam_only_key_is_refused(key: str) -> None:
     with pytest.raises(ValueError, match=key):
         optimizer.add_param_group(dict(params=[torch.zeros(2, requires_grad=True)], **{key: False}))
     assert len(optimizer.param_groups) == 1
-    # and so is one put into a group after its first step (maximize=True went on descending)
+    # and so is one put into a group after its first step (maximize=True would go on descending)
     p.grad = torch.ones(3)
     optimizer.step()
     before = p.clone()
@@ -1311,7 +1311,7 @@ def test_a_loaded_state_keeps_this_optimizers_compiled() -> None:
         loaded.load_state_dict(saved.state_dict())
         assert loaded.param_groups[0]["compiled"] is compiled
     older = saved.state_dict()
-    del older["param_groups"][0]["compiled"]  # a state dict saved before compiled existed
+    del older["param_groups"][0]["compiled"]  # a state dict without it, as torch's Adam's
     for compiled in (False, True):
         loaded = DAmsGrad([param.clone()], k_dof=1.0, compiled=compiled)
         loaded.load_state_dict(older)
