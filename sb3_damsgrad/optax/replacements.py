@@ -25,7 +25,7 @@ class ReplacementReading(NamedTuple):
     :param sizes: per leaf, its number of elements
     """
 
-    count: int
+    count: int  # type: ignore[assignment]  # the state's name for it, over tuple.count
     counted: int
     replaced: np.ndarray
     sizes: np.ndarray

@@ -50,7 +50,7 @@ class ScaleByDAmsGradState(NamedTuple):
     :param counted: the steps counted so far (every ``track_every``-th step), int32
     """
 
-    count: jax.Array
+    count: jax.Array  # type: ignore[assignment]  # optax's name for it, over tuple.count
     mu: optax.Updates
     nu: optax.Updates
     nu_max: optax.Updates
@@ -125,6 +125,7 @@ def _cast(value: Any, dtype: Any) -> Any:
 def _one_minus_power(base: Any, count: jax.Array) -> jax.Array:
     """``1 - base**count`` as ``-expm1(count * log(base))``: accurate in float32 too, where ``1 - 0.999**1``
     computed from a float32 power is off by 1e-5 relative. A Python ``base`` is logged in double precision."""
+    log_base: Any
     if isinstance(base, (int, float)):
         log_base = math.log(base) if base > 0 else -math.inf
     else:
@@ -189,6 +190,8 @@ def _t_weights(updates: Any, mu: Any, nu: Any, t_weight: Any, *, b1: Any, eps: A
         diff = m.astype(acc) - g.astype(acc)
         _, own_eps = jax.lax.optimization_barrier((g, jnp.asarray(eps).astype(acc)))
         sq_dist = jnp.sum(diff * diff / (v.astype(acc) + own_eps))
+        numerator: Any
+        offset: Any
         if isinstance(k_dof, (int, float)):
             numerator, offset = (k_dof + 1.0) * d, k_dof * d
         else:
@@ -207,7 +210,7 @@ def _t_weights(updates: Any, mu: Any, nu: Any, t_weight: Any, *, b1: Any, eps: A
 def _first_momentum(updates: Any, state: ScaleByDAmsGradState, *, b1: Any, eps: Any, k_dof: Any) -> tuple[Any, Any]:
     """The new ``m`` and ``W`` of every leaf. A traced ``k_dof`` picks its branch at run time (``lax.cond``):
     ``k_dof = inf`` skips the reduction there too."""
-    one_minus_b1 = 1 - b1 if isinstance(b1, (int, float)) else 1 - jnp.asarray(b1)
+    one_minus_b1: Any = 1 - b1 if isinstance(b1, (int, float)) else 1 - jnp.asarray(b1)
 
     def plain(_: Any) -> tuple[Any, Any]:
         return jax.tree.map(lambda m: jnp.asarray(one_minus_b1).astype(m.dtype), state.mu), state.t_weight
@@ -217,10 +220,7 @@ def _first_momentum(updates: Any, state: ScaleByDAmsGradState, *, b1: Any, eps: 
 
     number = concrete(k_dof)
     if number is not None and math.isinf(number):
-        weight = one_minus_b1 if isinstance(one_minus_b1, (int, float)) else None
-        mu = jax.tree.map(
-            lambda g, m: _lerp(m, g, one_minus_b1.astype(m.dtype) if weight is None else weight), updates, state.mu
-        )
+        mu = jax.tree.map(lambda g, m: _lerp(m, g, _cast(one_minus_b1, m.dtype)), updates, state.mu)
         return mu, state.t_weight
     if number is None:
         weights, t_weight = jax.lax.cond(jnp.isinf(k_dof), plain, student, None)
