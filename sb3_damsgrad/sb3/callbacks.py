@@ -30,7 +30,7 @@ __all__ = ["POLICY_OPTIMIZER", "SwapOptimizerCallback", "VmaxReplacementCallback
 POLICY_OPTIMIZER = "policy"
 #: why an agent built from a YAML that names a DAmsGrad may have none: the two ways rl_zoo3 drops it
 _NO_DAMSGRAD_CAUSES = (
-    "Under rl_zoo3 train -optimize (or python -m rl_zoo3.train -optimize), add --gym-packages sb3_damsgrad.zoo.tuning: rl_zoo3's samplers replace the "
+    "Under rl_zoo3 train -optimize, add --gym-packages sb3_damsgrad.zoo.tuning: rl_zoo3's samplers replace the "
     "YAML's policy_kwargs, and with them the optimizer; rl_zoo3 -i continues a loaded agent with the optimizer "
     "it was saved with"
 )
