@@ -235,8 +235,12 @@ def optimizer_defaults(cls: type[DAmsGrad], **kwargs: Any) -> dict[str, Any]:
     """
     bound = inspect.signature(cls).bind_partial(**kwargs)
     bound.apply_defaults()
-    values = {**bound.arguments.pop("kwargs", {}), **bound.arguments}
     known = inspect.signature(DAmsGrad).parameters
+    passed_on = bound.arguments.pop("kwargs", {})  # what the class hands on to DAmsGrad, which must take it
+    for name in passed_on:
+        if name not in known:
+            raise TypeError(f"{cls.__name__}() got an unexpected keyword argument {name!r}")
+    values = {**passed_on, **bound.arguments}
     own = inspect.signature(DAmsGrad).bind_partial(**{k: v for k, v in values.items() if k in known and k != "params"})
     own.apply_defaults()
     group = dict(own.arguments)

@@ -321,13 +321,14 @@ class SwapOptimizerCallback(BaseCallback):
             raise ValueError(f"Invalid optimizer_kwargs={optimizer_kwargs!r}: it must be a dict")
         self.optimizer_kwargs = dict(optimizer_kwargs or {})
         check_swap_kwargs(self.optimizer_kwargs)
-        # bad hyperparameters fail here too, as the optimizer would refuse them; the policy's class, known
-        # only when training starts, is a DAmsGrad, which may take more keywords than DAmsGrad's own
-        if self.optimizer_class is not None:
-            optimizer_defaults(self.optimizer_class, **self.optimizer_kwargs)
-        else:
+        # bad hyperparameters fail here too, as the optimizer would refuse them. The policy's class ("policy"),
+        # known only when training starts, is a DAmsGrad, which may take more keywords than DAmsGrad's own;
+        # the default (None) swaps a fresh Adam to td-AmsGrad, so it takes TdAmsGrad's
+        if self.optimizer == POLICY_OPTIMIZER:
             own = inspect.signature(DAmsGrad).parameters
             optimizer_defaults(DAmsGrad, **{k: v for k, v in self.optimizer_kwargs.items() if k in own})
+        else:
+            optimizer_defaults(self.optimizer_class or TdAmsGrad, **self.optimizer_kwargs)
         self.swapped: list[str] = []
 
     def _policy_optimizer(self, optimizers: dict[str, torch.optim.Optimizer]) -> tuple[type[DAmsGrad], dict[str, Any]]:

@@ -131,7 +131,8 @@ def test_swap_callback_names_a_misspelt_optimizer_or_attribute() -> None:
     [
         (lambda: SwapOptimizerCallback(torch.optim.SGD), "optimizer_class='SGD' is neither a DAmsGrad class"),
         (lambda: SwapOptimizerCallback(torch.optim.Adam), "for torch's Adam, the preset 'adam'"),
-        (lambda: SwapOptimizerCallback(None), "optimizer_class=None"),  # type: ignore[arg-type]
+        (lambda: SwapOptimizerCallback(""), "name=''"),
+        (lambda: SwapOptimizerCallback(False), "optimizer_class=False"),  # type: ignore[arg-type]
         (lambda: SwapOptimizerCallback(only=None), "only=None"),  # type: ignore[arg-type]
         (lambda: SwapOptimizerCallback(optimizer_kwargs="beta3"), "optimizer_kwargs='beta3'"),  # type: ignore[arg-type]
         (lambda: SwapOptimizerCallback(optimizer_kwargs=dict(beta3=2.0)), "beta3=2.0"),
