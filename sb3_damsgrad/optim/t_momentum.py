@@ -91,6 +91,9 @@ class DistanceCache(NamedTuple):
     :param scratch: two buffers of ``chunk`` elements in the accumulation dtype (``None`` without chunked tensors)
     :param chunk_views: per chunked tensor, its chunks of ``m`` and ``v`` and of the scratch buffers;
         ``m`` and ``v`` are updated in place, so these views stay valid while the same tensors are passed
+    :param small_flat: the flat views of the small tensors' ``m`` and ``v`` (valid as ``chunk_views``), and
+        a buffer of three rows that their concatenations and the gradients' fill; ``None`` without small
+        tensors, where one is not contiguous, or where the accumulation dtype is not the tensors' own
     """
 
     numels: list[int]
@@ -102,6 +105,7 @@ class DistanceCache(NamedTuple):
     chunk: int
     scratch: Tensor | None
     chunk_views: list[_ChunkViews]
+    small_flat: tuple[list[Tensor], list[Tensor], Tensor] | None = None
 
 
 def distance_cache(exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor]) -> DistanceCache:
@@ -135,7 +139,13 @@ def distance_cache(exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor]) -> Distanc
                 [scratch[1, :n] for n in lengths],  # type: ignore[index]
             )
         )
+    small_flat = None
+    moments = [tensors[i] for tensors in (exp_avgs, exp_avg_sqs) for i in small]
+    if small and exp_avgs[0].dtype == acc_dtype and all(t.is_contiguous() for t in moments):
+        buffer = torch.empty((3, sum(numels[i] for i in small)), dtype=acc_dtype, device=device)
+        small_flat = ([exp_avgs[i].view(-1) for i in small], [exp_avg_sqs[i].view(-1) for i in small], buffer)
     return DistanceCache(
+        small_flat=small_flat,
         numels=numels,
         counts=torch.tensor([max(n, 1) for n in numels], dtype=acc_dtype, device=device),
         small=small,
@@ -183,9 +193,9 @@ def squared_distances(
     device, acc_dtype = exp_avgs[0].device, cache.counts.dtype
     small, chunked = cache.small, cache.chunked
     if small:
-        flat = [torch.cat([tensors[i].reshape(-1) for i in small]).to(acc_dtype) for tensors in (grads, exp_avgs)]
-        scale = torch.cat([exp_avg_sqs[i].reshape(-1) for i in small]).to(acc_dtype).add_(eps)
-        diff = flat[0].sub_(flat[1])
+        diff, m_flat, scale = _concatenated_small(grads, exp_avgs, exp_avg_sqs, cache)
+        diff.sub_(m_flat)
+        scale.add_(eps)
         # unsafe: the lengths are ours and valid, and checking them reads two values back to the host
         terms = _finite_or_inf(diff.mul_(diff).div_(scale))
         segment_sums = torch.segment_reduce(terms, "sum", lengths=cache.small_lengths, unsafe=True)
@@ -212,6 +222,23 @@ def squared_distances(
             return sums
     _reduce_through_scratch(grads, exp_avgs, exp_avg_sqs, cache, chunked, sums, eps)
     return sums
+
+
+def _concatenated_small(
+    grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor], cache: DistanceCache
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The small tensors' ``g``, ``m`` and ``v``, each concatenated into one flat tensor in the
+    accumulation dtype: into the rows of the cache's buffer where it has one (out= takes no gradient
+    that requires grad, so only with grad mode off), else into new tensors."""
+    small, acc_dtype = cache.small, cache.counts.dtype
+    if cache.small_flat is not None and not torch.is_grad_enabled():
+        m_flat, v_flat, buffer = cache.small_flat
+        torch.cat([grads[i].reshape(-1) for i in small], out=buffer[0])
+        torch.cat(m_flat, out=buffer[1])
+        torch.cat(v_flat, out=buffer[2])
+        return buffer[0], buffer[1], buffer[2]
+    g, m, v = (torch.cat([tensors[i].reshape(-1) for i in small]).to(acc_dtype) for tensors in (grads, exp_avgs, exp_avg_sqs))
+    return g, m, v
 
 
 def _reduce_through_scratch(
