@@ -19,7 +19,9 @@ caches), which gives the machine's copy bandwidth in that round (bytes read plus
 the time). Each contender's table row shows an estimate of the bytes its step moves to and from
 memory (:func:`bytes_per_step`: the reads and writes of its passes over the parameters, gradients and
 moments, scratch buffers that stay in cache not counted) and the median over rounds of its step time
-over the floor of that estimate at that round's bandwidth. At SB3's sizes the tensors fit in cache,
+over the floor of that estimate at that round's bandwidth. One core streaming the many tensors of
+torch's fused kernel at once can outrun one ``copy_`` (its ``x floor`` can be below 1), so a second
+floor takes the rate at which that kernel moved its own bytes in the same round. At SB3's sizes the tensors fit in cache,
 so there the floor is far below what per-op overhead costs.
 
 The targets checked at the end (PASS / FAIL / SKIP lines, each with the bootstrap CI of its median):
@@ -347,6 +349,16 @@ class Timings:
         rounds = zip(self.per_round[contender], self.copy_seconds)
         return statistics.median(t / (nbytes / copy_bandwidth(self.copy_bytes, c)) for t, c in rounds)
 
+    def over_kernel_floor(self, contender: str) -> float:
+        """Median over rounds of the contender's step time over its bytes' time at the rate torch's fused
+        kernel moved its own bytes in that round (one core streaming many tensors at once outruns one ``copy_``).
+
+        :param contender: the contender's name
+        :return: the ratio (1: as close to memory's speed as torch's fused AMSGrad)
+        """
+        share = self.step_bytes[FUSED_BASELINE] / self.step_bytes[contender]
+        return statistics.median(ratio * share for ratio in self.ratios(contender, FUSED_BASELINE))
+
     def median_time(self, contender: str) -> float:
         """Median over rounds of the per-step time.
 
@@ -506,10 +518,12 @@ def format_table(timings: Timings) -> list[str]:
         "",
         f"copy bandwidth {timings.bandwidth() / 1e9:.2f} GB/s (median over rounds of a {timings.copy_bytes >> 20} MiB "
         "copy_, bytes read plus written); MB/step: the bytes each step reads and writes by the traffic model; "
-        "x floor: its time over those bytes' time at that bandwidth",
+        "x floor: its time over those bytes' time at that bandwidth; x kernel floor: its time over those bytes' "
+        "time at the rate torch's fused AMSGrad moved its own",
         "",
-        "| contender | median µs/step | ratio vs fused | ratio vs foreach | vs fused p25-p75 | MB/step | x floor |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| contender | median µs/step | ratio vs fused | ratio vs foreach | vs fused p25-p75 | MB/step | x floor "
+        "| x kernel floor |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for label in timings.per_round:
         ratios = sorted(timings.ratios(label, FUSED_BASELINE))
@@ -517,7 +531,8 @@ def format_table(timings: Timings) -> list[str]:
         lines.append(
             f"| {label} | {1e6 * timings.median_time(label):,.1f} | {timings.ratio(label, FUSED_BASELINE):.3f} "
             f"| {timings.ratio(label, FOREACH_BASELINE):.3f} | {q1:.2f}-{q3:.2f} "
-            f"| {timings.step_bytes[label] / 1e6:,.2f} | {timings.over_floor(label):,.2f} |"
+            f"| {timings.step_bytes[label] / 1e6:,.2f} | {timings.over_floor(label):,.2f} "
+            f"| {timings.over_kernel_floor(label):,.2f} |"
         )
     return lines
 

@@ -50,7 +50,7 @@ def test_step_time_reports_table_and_targets(tmp_path: Path) -> None:
     assert "td-AmsGrad default, compiled=True <= 1.60x torch AMSGrad fused at sb3-64x64: " in printed
     assert "td-AmsGrad's fastest path (" in printed
     assert "SKIP DAmsGrad default <= 1.05x torch AMSGrad fused at mlp-10M (not run)" in printed
-    assert "copy bandwidth " in report and "| MB/step | x floor |" in report
+    assert "copy bandwidth " in report and "| MB/step | x floor | x kernel floor |" in report
 
 
 def test_sac_throughput_reports_every_contender(tmp_path: Path) -> None:
@@ -141,3 +141,7 @@ def test_the_targets_give_a_verdict_for_each_size_and_name_the_fastest_td_path()
     assert results["mlp-10M"].bandwidth() == pytest.approx(1.5e9)
     assert results["mlp-10M"].over_floor(fused) == pytest.approx(2000.0)
     assert results["mlp-10M"].over_floor(default) == pytest.approx(2080.0)
+    # at the kernel's rate: the same bytes in 1.04x its time
+    assert results["mlp-10M"].over_kernel_floor(default) == pytest.approx(1.04)
+    results["mlp-10M"].step_bytes[td] = 2000  # twice the kernel's bytes in 1.5x its time
+    assert results["mlp-10M"].over_kernel_floor(td) == pytest.approx(0.75)
