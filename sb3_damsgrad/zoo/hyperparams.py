@@ -115,7 +115,7 @@ def zoo_hyperparams(algo: str, env_id: str) -> dict[str, Any]:
         listed = f"its PyBullet ones: {', '.join(bullet)}" if bullet else f"it has none for PyBullet; {len(table)} others"
         raise ValueError(
             f"rl_zoo3 has no tuned {algo} hyperparameters for env={env_id!r}{stand_in} (its 'default' entry, tuned "
-            f"for no task, is not used); {listed}"
+            f"for no task, is not used); {listed} (searched {folder.joinpath(f'{algo}.yml')})"
         )
     return dict(table[source])
 
@@ -213,8 +213,9 @@ def damsgrad_hyperparams(
     variant: str = DEFAULT_VARIANT,
     log_freq: int = DEFAULT_LOG_FREQ,
     beta3: float | None = None,
+    params: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """rl_zoo3's hyperparameters with only the optimizer changed, and the replacement callback on.
+    """rl_zoo3's hyperparameters (or ``params``) with only the optimizer changed, and the replacement callback on.
 
     For SAC, TQC and CrossQ the entropy-coefficient optimizer is swapped to the policy's by
     :class:`~sb3_damsgrad.SwapOptimizerCallback` (``optimizer: policy``), so the whole agent uses
@@ -225,6 +226,8 @@ def damsgrad_hyperparams(
     :param variant: a name from :data:`VARIANTS`
     :param log_freq: ``log_freq`` of :class:`~sb3_damsgrad.VmaxReplacementCallback`
     :param beta3: a ``beta3`` other than the preset's
+    :param params: the hyperparameters to change, e.g. an entry of the user's own YAML; default
+        rl_zoo3's tuned ones (:func:`zoo_hyperparams`)
     """
     if variant not in (*VARIANTS, *PEERS):
         raise ValueError(f"Unknown variant={variant!r}; choose one of {list(VARIANTS) + list(PEERS)}")
@@ -236,11 +239,12 @@ def damsgrad_hyperparams(
         check_beta3(beta3)
     if algo in NO_OPTIMIZER_ALGOS and variant != TORCH_ADAM:
         raise ValueError(f"algo={algo!r} trains without a gradient optimizer: it has no {variant} variant")
-    params = zoo_hyperparams(algo, env_id)
+    source = "rl_zoo3's" if params is None else "the"
+    params = zoo_hyperparams(algo, env_id) if params is None else dict(params)
     try:
         kwargs = policy_kwargs_string(params.get("policy_kwargs"), variant, algo, beta3)
     except ValueError as error:
-        raise ValueError(f"rl_zoo3's {algo} entry for {env_id}: {error}") from None
+        raise ValueError(f"{source} {algo} entry for {env_id}: {error}") from None
     if kwargs is not None:
         params["policy_kwargs"] = kwargs
     if algo == "a2c" and variant == TORCH_ADAM:
