@@ -25,7 +25,7 @@ from sb3_damsgrad.zoo.hyperparams import (
     zoo_hyperparams,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 #: overrides that make a run last a few seconds; everything else comes from the YAML
 SHORT = {
     "ppo": ["n_envs:2", "n_steps:64", "batch_size:64", "n_epochs:1"],
