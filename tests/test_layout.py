@@ -68,9 +68,7 @@ def test_imports_run_down_the_arrows(path: Path) -> None:
         assert LEVELS[parts[1]] <= level or parts[1] == room, f"{path.name} ({room}) imports {name}, up the arrows"
 
 
-@pytest.mark.parametrize(
-    "path", [p for p in MODULES if _room(p) in (*CORE, "top")], ids=lambda p: str(p.relative_to(PACKAGE))
-)
+@pytest.mark.parametrize("path", [p for p in MODULES if _room(p) in (*CORE, "top")], ids=lambda p: str(p.relative_to(PACKAGE)))
 def test_the_core_imports_only_torch_numpy_and_sb3(path: Path) -> None:
     if _room(path) == "top" and path.name == "__main__.py":
         return  # the command line, which names the extra it lacks
@@ -81,9 +79,7 @@ def test_the_core_imports_only_torch_numpy_and_sb3(path: Path) -> None:
         assert top in CORE_THIRD_PARTY, f"{path.relative_to(PACKAGE)} imports {name}, which the core install lacks"
 
 
-@pytest.mark.parametrize(
-    "path", [p for p in MODULES if _room(p) in (*CORE, "top")], ids=lambda p: str(p.relative_to(PACKAGE))
-)
+@pytest.mark.parametrize("path", [p for p in MODULES if _room(p) in (*CORE, "top")], ids=lambda p: str(p.relative_to(PACKAGE)))
 def test_core_modules_stay_small(path: Path) -> None:
     lines = len(path.read_text().splitlines())
     assert lines <= MOST_LINES, f"{path.relative_to(PACKAGE)} has {lines} lines"
