@@ -52,17 +52,6 @@ class PresetDefaults(NamedTuple):
     k_dof: float
 
 
-#: each variant's defaults, by the names the paper and the YAMLs use
-PRESET_DEFAULTS: dict[str, PresetDefaults] = {
-    "adam": PresetDefaults(SAME_AS_BETA2, math.inf),
-    "amsgrad": PresetDefaults(1.0, math.inf),
-    "d-amsgrad": PresetDefaults(0.99999, math.inf),
-    "t-adam": PresetDefaults(SAME_AS_BETA2, 1.0),
-    "t-amsgrad": PresetDefaults(1.0, 1.0),
-    "td-amsgrad": PresetDefaults(0.99999, 1.0),
-}
-
-
 def _beta2(betas: Any) -> Any:
     """``beta2`` of a pair ``betas``; ``None`` for anything else, which DAmsGrad refuses, naming ``betas``."""
     return betas[1] if isinstance(betas, (tuple, list)) and len(betas) == 2 else None
@@ -196,6 +185,17 @@ PRESETS: dict[str, type[DAmsGrad]] = {
     "t-amsgrad": TAmsGrad,
     "td-amsgrad": TdAmsGrad,
 }
+
+
+def _signature_defaults(cls: type[DAmsGrad]) -> PresetDefaults:
+    """A preset's ``beta3`` and ``k_dof`` as its constructor's signature gives them (``beta3=None``: beta2)."""
+    parameters = inspect.signature(cls).parameters
+    beta3 = parameters["beta3"].default
+    return PresetDefaults(SAME_AS_BETA2 if beta3 is None else beta3, parameters["k_dof"].default)
+
+
+#: each variant's defaults, by the names the paper and the YAMLs use, read from the classes' signatures
+PRESET_DEFAULTS: dict[str, PresetDefaults] = {name: _signature_defaults(cls) for name, cls in PRESETS.items()}
 
 
 def _key(name: str) -> str:
