@@ -2,7 +2,7 @@
 # The PPO grid of docs/experiments/nonstationary-rl.md: rl_zoo3's PPO on the swing-up whose reward scale
 # switches x1 -> x10 -> x0.1 -> x1 every 50,000 environment steps (6,250 steps of each of PPO's 8 copies),
 # 200,000 steps a run, one run at a time; then the same sequence on the fixed task (the same phases, nothing
-# changed) for four of the variants, in docs/results/rl-nonstationary-ppo-fixed. It adds one seed to every variant per round, so that a stopped
+# changed) for torch Adam and d-AmsGrad(0.9995), in docs/results/rl-nonstationary-ppo-fixed. It adds one seed to every variant per round, so that a stopped
 # grid leaves whole seeds; run it again to resume (`sb3-damsgrad rl` skips finished runs and redoes a
 # half-finished one). SEEDS (default 10) is the number of seeds to reach; JOBS (default 1) runs in parallel.
 # Each round writes the report (report.md, CSVs, curves.png) and the per-phase report (phases.md) of the runs so
@@ -13,10 +13,10 @@ COMMON=(--algos ppo --gym-packages sb3_damsgrad.envs --env-kwargs phase_steps:62
   --eval-episodes 3 --jobs "${JOBS:-1}" --overwrite --no-progress)
 for seeds in $(seq 1 "${SEEDS:-10}"); do
   sb3-damsgrad rl "${COMMON[@]}" --envs InvertedPendulumSwingupRewardScaleBulletEnv-v0 \
-    --variants torch-adam "d-amsgrad(beta3=0.9995)" amsgrad adam-rel reset-at-switch "d-amsgrad(beta3=0.999)" \
+    --variants torch-adam "d-amsgrad(beta3=0.9995)" amsgrad adam-rel reset-at-switch "d-amsgrad(beta3=0.9999)" \
       d-amsgrad adam-equal-betas td-amsgrad \
     --seeds "$seeds" --output-dir "$OUT" "$@" || exit $?
   sb3-damsgrad rl "${COMMON[@]}" --envs InvertedPendulumSwingupFixedBulletEnv-v0 \
-    --variants torch-adam "d-amsgrad(beta3=0.9995)" amsgrad adam-rel \
+    --variants torch-adam "d-amsgrad(beta3=0.9995)" \
     --seeds "$seeds" --output-dir "$OUT-fixed" "$@" || exit $?
 done
