@@ -393,13 +393,24 @@ def trained_steps(model_zip: Path) -> int:
 
 
 def optimizer_updates(model_zip: Path) -> int:
-    """The number of optimizer steps a saved agent took: the largest ``step`` in its optimizers' state.
+    """The number of optimizer steps a saved agent took, from its update counter ``_n_updates``.
+
+    SB3's on-policy agents with minibatches (PPO and its sb3-contrib kin) count epochs there, each of
+    ``ceil(n_steps * n_envs / batch_size)`` steps; the others count gradient steps (A2C one per rollout).
+    The optimizers' own ``step`` counts would not do: Adam-Rel resets them and "reset at switch" drops them.
+    An agent without the counter gives the largest ``step`` in its optimizers' state.
 
     :param model_zip: an SB3 model file
     """
     from stable_baselines3.common.save_util import load_from_zip_file
 
-    _, params, _ = load_from_zip_file(model_zip, device="cpu", load_data=False)
+    data, params, _ = load_from_zip_file(model_zip, device="cpu")
+    data = data or {}
+    if "_n_updates" in data:
+        updates = int(data["_n_updates"])
+        if all(key in data for key in ("n_epochs", "n_steps", "batch_size")):
+            updates *= -(-int(data["n_steps"]) * int(data.get("n_envs", 1)) // int(data["batch_size"]))
+        return updates
     optimizer_states: list[Any] = [v for k, v in (params or {}).items() if "optimizer" in k]
     steps = [float(s["step"]) for value in optimizer_states for s in value.get("state", {}).values() if "step" in s]
     return int(max(steps, default=0))
