@@ -28,11 +28,6 @@ exclude_patterns = [
     "_build",
     # the experiments' own reports and data: their pages under experiments/ show them
     "results/**",
-    # earlier runs of a benchmark that a later file of the same command holds
-    "benchmarks/step_time_cpu_mlp10M.md",
-    "benchmarks/step_time_cpu_mlp10M_compiled.md",
-    "benchmarks/step_time_cpu_mlp10M_slower.md",
-    "benchmarks/sac_throughput_cpu_busy.md",
 ]
 
 # MyST: $...$ maths, ::: fences, heading anchors for [text](page.md#anchor) links
