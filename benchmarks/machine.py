@@ -21,6 +21,8 @@ MEASURED_MODULES = (
     "sb3/callbacks.py",
     "sb3/swap.py",
 )
+#: the modules of ``sb3_damsgrad`` the JAX benchmarks run
+MEASURED_JAX_MODULES = ("optax/transform.py", "optax/alias.py", "optax/agents.py", "optax/replacements.py")
 
 
 def usable_cores() -> set[int]:
@@ -63,30 +65,32 @@ def system_lines(with_load: bool = False) -> list[str]:
     return [cpu, f"- torch {torch.__version__}, Python {platform.python_version()}, {platform.system()} {platform.release()}"]
 
 
-def source_fingerprint() -> str:
+def source_fingerprint(modules: Sequence[str] = MEASURED_MODULES) -> str:
     """A short hash of the measured ``sb3_damsgrad`` modules, to tell which code state a report measured.
 
+    :param modules: their paths inside the package
     :return: 12 hexadecimal digits
     """
     import sb3_damsgrad  # here: the scripts put a checkout on sys.path first where the package is not installed
 
     digest = hashlib.sha256()
     package = Path(sb3_damsgrad.__file__).parent
-    for name in MEASURED_MODULES:
+    for name in modules:
         path = package / name
         digest.update(name.encode())
         digest.update(path.read_bytes() if path.exists() else b"")
     return digest.hexdigest()[:12]
 
 
-def code_line() -> str:
+def code_line(modules: Sequence[str] = MEASURED_MODULES) -> str:
     """A markdown bullet line: the package version and the hash of the measured modules.
 
+    :param modules: their paths inside the package
     :return: the line
     """
     import sb3_damsgrad
 
-    return f"- sb3-damsgrad {sb3_damsgrad.__version__} (sha256 of {', '.join(MEASURED_MODULES)}: {source_fingerprint()})"
+    return f"- sb3-damsgrad {sb3_damsgrad.__version__} (sha256 of {', '.join(modules)}: {source_fingerprint(modules)})"
 
 
 def command_line(argv: Sequence[str] | None) -> str:

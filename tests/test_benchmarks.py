@@ -63,6 +63,20 @@ def test_sac_throughput_reports_every_contender(tmp_path: Path) -> None:
     assert "- td-amsgrad+vmax-callback vs td-amsgrad: " in report  # every checked target's per-round ratios
 
 
+def test_sbx_throughput_reports_every_contender_and_the_target(tmp_path: Path) -> None:
+    pytest.importorskip("sbx")
+    output = tmp_path / "sbx.md"
+    args = ("--rounds", "2", "--steps", "16", "--warmup", "24", "--learning-starts", "8", "--output", str(output))
+    printed = run_script("sbx_throughput.py", *args, cwd=tmp_path)
+    report = output.read_text()
+    for contender in ("sbx-adam", "td-amsgrad", "td-amsgrad+callback"):
+        assert f"| {contender} |" in report
+    assert "- td-amsgrad+callback vs sbx-adam: " in report
+    assert "td-amsgrad+callback fps >= 0.97x sbx-adam, wall clock: " in printed
+    printed = run_script("sbx_throughput.py", *args[:-2], "--part", "train", cwd=tmp_path)
+    assert "train calls per second" in printed and "td-amsgrad train calls/s >= 0.97x sbx-adam, cpu clock: " in printed
+
+
 def test_td_breakdown_prints_every_part(tmp_path: Path) -> None:
     printed = run_script("td_breakdown.py", "--rounds", "1", "--steps", "1", cwd=tmp_path)
     for part in ("torch AMSGrad fused", "DAmsGrad default", "td-AmsGrad default", "td-AmsGrad reduction", "read g, m, v once"):
