@@ -125,13 +125,15 @@ def format_table(results: Throughput, part: str) -> list[str]:
     :param part: ``learn`` (environment steps per second) or ``train`` (train calls per second)
     :return: the table's lines, with a heading
     """
-    what, unit = ("environment steps per second", "steps") if part == "learn" else ("train calls per second", "calls")
+    what, unit, rate = ("environment steps per second", "steps", "fps")
+    if part == "train":
+        what, unit, rate = ("train calls per second", "calls", "calls/s")
     lines = [
         f"### SBX SAC on {ENV_ID}: {what} ({results.rounds} rounds x {results.steps} {unit})",
         "",
         "wall: `time.perf_counter`; cpu: `time.process_time` of this process; ratios are medians of per-round ratios",
         "",
-        f"| contender | median fps wall | ratio vs {BASELINE} wall | median fps cpu | ratio vs {BASELINE} cpu |",
+        f"| contender | median {rate} wall | ratio vs {BASELINE} wall | median {rate} cpu | ratio vs {BASELINE} cpu |",
         "|---|---:|---:|---:|---:|",
     ]
     for name in results.contenders:
@@ -140,7 +142,7 @@ def format_table(results: Throughput, part: str) -> list[str]:
             cells += [f"{results.median_fps(name, clock):.1f}", f"{results.ratio(name, BASELINE, clock):.3f}"]
         lines.append("| " + " | ".join(cells) + " |")
     for clock in CLOCKS:
-        lines += ["", f"per-round fps ratios, {clock}:", ""]
+        lines += ["", f"per-round {'fps ' if part == 'learn' else ''}ratios, {clock}:", ""]
         for name in results.contenders[1:]:
             lines.append(f"- {name} vs {BASELINE}: " + ", ".join(f"{r:.3f}" for r in results.ratios(name, BASELINE, clock)))
     return lines
