@@ -23,6 +23,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.evaluation import evaluate_policy
 
@@ -73,8 +74,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=1, help="torch CPU threads (default: 1)")
     parser.add_argument("--output", type=Path, help="also write the report (Markdown) here")
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
     command = shlex.join(["python", "benchmarks/sbx_vs_sb3_pendulum.py", *(argv if argv is not None else sys.argv[1:])])
 
     results: dict[str, list[float]] = {"sb3": [], "sbx": []}
@@ -95,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         f"- CPU: {cpu_model()}, {len(os.sched_getaffinity(0))} usable cores (shared with other processes)",
         f"- Python {platform.python_version()}, {args.steps:,} steps per run, learning_rate {LEARNING_RATE}, "
         f"{args.eval_episodes} deterministic evaluation episodes",
+        f"- torch {torch.__version__} ({torch.get_num_threads()} thread(s)), XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}",
         f"- command: `{command}`",
         "",
         "| seed | framework | mean return | std | steps/s |",
