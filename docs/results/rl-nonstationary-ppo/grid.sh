@@ -11,7 +11,10 @@ cd "$(dirname "$0")/../../.." || exit 1
 OUT=docs/results/rl-nonstationary-ppo
 COMMON=(--algos ppo --gym-packages sb3_damsgrad.envs --env-kwargs phase_steps:6250 --steps 200000 --eval-freq 10000
   --eval-episodes 3 --jobs "${JOBS:-1}" --overwrite --no-progress)
+# a round whose next seed has begun was reported when it finished: a resumed grid skips it
+begun() { compgen -G "$OUT/runs/ppo/*/*/seed$1/run.json" > /dev/null; }
 for seeds in $(seq 1 "${SEEDS:-10}"); do
+  begun "$seeds" && continue
   sb3-damsgrad rl "${COMMON[@]}" --envs InvertedPendulumSwingupRewardScaleBulletEnv-v0 \
     --variants torch-adam "d-amsgrad(beta3=0.9995)" amsgrad adam-rel reset-at-switch "d-amsgrad(beta3=0.9999)" \
       d-amsgrad adam-equal-betas td-amsgrad \
