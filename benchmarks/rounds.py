@@ -19,6 +19,23 @@ from typing import Any
 CLOCKS = ("wall", "cpu")
 
 
+def timed(work: Callable[[], int]) -> dict[str, float]:
+    """Run ``work`` with the garbage collector off and give its rate by clock.
+
+    :param work: does the timed work and returns how many units (steps, calls) it did
+    :return: units per second, by clock (see :data:`CLOCKS`)
+    """
+    gc.collect()
+    gc.disable()
+    try:
+        start, start_cpu = time.perf_counter(), time.process_time()
+        done = work()
+        elapsed, elapsed_cpu = time.perf_counter() - start, time.process_time() - start_cpu
+    finally:
+        gc.enable()
+    return {"wall": done / elapsed, "cpu": done / elapsed_cpu}
+
+
 def learn(model: Any, callback: Any, steps: int, *, first: bool = False) -> dict[str, float]:
     """One ``model.learn`` call, timed, with the garbage collector off.
 
@@ -29,16 +46,12 @@ def learn(model: Any, callback: Any, steps: int, *, first: bool = False) -> dict
     :return: environment steps per second, by clock (see :data:`CLOCKS`)
     """
     before = 0 if first else model.num_timesteps
-    gc.collect()
-    gc.disable()
-    try:
-        start, start_cpu = time.perf_counter(), time.process_time()
+
+    def work() -> int:
         model.learn(steps, callback=callback or None, reset_num_timesteps=first)
-        elapsed, elapsed_cpu = time.perf_counter() - start, time.process_time() - start_cpu
-    finally:
-        gc.enable()
-    done = model.num_timesteps - before
-    return {"wall": done / elapsed, "cpu": done / elapsed_cpu}
+        return model.num_timesteps - before
+
+    return timed(work)
 
 
 @dataclass

@@ -30,10 +30,8 @@ step, each waited for until its result is computed; the rates are then train cal
 from __future__ import annotations
 
 import argparse
-import gc
 import os
 import sys
-import time
 from collections.abc import Callable, Sequence
 from importlib.metadata import version
 from pathlib import Path
@@ -52,7 +50,7 @@ from machine import (
     command_line,
     system_lines,
 )  # benchmarks/ is on sys.path when a script in it runs
-from rounds import CLOCKS, Throughput, benchmark, learn
+from rounds import CLOCKS, Throughput, benchmark, learn, timed
 from verdict import verdict
 
 ENV_ID = "Pendulum-v1"
@@ -105,17 +103,14 @@ def train_calls(model: Any, callback: Any, steps: int) -> dict[str, float]:
     :param steps: the number of calls
     :return: calls per second, by clock (see :data:`rounds.CLOCKS`)
     """
-    gc.collect()
-    gc.disable()
-    try:
-        start, start_cpu = time.perf_counter(), time.process_time()
+
+    def work() -> int:
         for _ in range(steps):
             model.train(gradient_steps=1, batch_size=model.batch_size)
         jax.block_until_ready(model.policy.actor_state.params)
-        elapsed, elapsed_cpu = time.perf_counter() - start, time.process_time() - start_cpu
-    finally:
-        gc.enable()
-    return {"wall": steps / elapsed, "cpu": steps / elapsed_cpu}
+        return steps
+
+    return timed(work)
 
 
 def format_table(results: Throughput, part: str) -> list[str]:
