@@ -48,11 +48,17 @@ CONTENDERS: dict[str, Callable[[], optax.GradientTransformation]] = {
     BASELINE: lambda: optax.amsgrad(1e-3),
     "optax.adam": lambda: optax.adam(1e-3),
     "d-AmsGrad": lambda: damsgrad_optax.damsgrad(1e-3),
-    "d-AmsGrad, track_replacements=False": lambda: damsgrad_optax.damsgrad(1e-3, track_replacements=False),
-    "d-AmsGrad, track_every=1": lambda: damsgrad_optax.damsgrad(1e-3, track_every=1),
+    "d-AmsGrad, track_replacements=True": lambda: damsgrad_optax.damsgrad(1e-3, track_replacements=True),
+    "d-AmsGrad, track_replacements=True, track_every=1": lambda: damsgrad_optax.damsgrad(
+        1e-3, track_replacements=True, track_every=1
+    ),
     "td-AmsGrad": lambda: damsgrad_optax.td_amsgrad(1e-3),
-    "td-AmsGrad, track_replacements=False": lambda: damsgrad_optax.td_amsgrad(1e-3, track_replacements=False),
+    "td-AmsGrad, track_replacements=True": lambda: damsgrad_optax.td_amsgrad(1e-3, track_replacements=True),
     "td-AmsGrad, inject_hyperparams": lambda: optax.inject_hyperparams(damsgrad_optax.td_amsgrad)(learning_rate=1e-3),
+    # a k_dof given to inject_hyperparams is traced: the momentum is then chosen at run time
+    "td-AmsGrad, inject_hyperparams(k_dof=1.0)": lambda: optax.inject_hyperparams(damsgrad_optax.td_amsgrad)(
+        learning_rate=1e-3, k_dof=1.0
+    ),
 }
 TARGETS = {"d-AmsGrad": 1.10, "td-AmsGrad": 1.5}
 

@@ -6,9 +6,9 @@ so that the timed part is training:
 
 * ``sbx-adam``: SBX's defaults (``optax.adam`` everywhere), no callback; the baseline;
 * ``td-amsgrad``: ``policy_kwargs=dict(optimizer_class=sb3_damsgrad.optax.td_amsgrad)`` and the entropy
-  coefficient's optimizer swapped to td-AmsGrad (``swap_entropy_optimizer``); the optimizers count
-  their v_max replacements in their state, every 10th step, as the preset does by default;
-* ``td-amsgrad+callback``: the same plus ``sb3_damsgrad.optax.VmaxReplacementCallback(log_freq=1000)``,
+  coefficient's optimizer swapped to td-AmsGrad (``swap_entropy_optimizer``), the preset's defaults;
+* ``td-amsgrad+callback``: the same built with ``track_replacements=True`` (the optimizers count their
+  v_max replacements in their state, every 10th step) and ``sb3_damsgrad.optax.VmaxReplacementCallback(log_freq=1000)``,
   which reads those counts into SB3's logger.
 
 Every model is built with the same seed and warmed up by one ``learn`` call, which also compiles its
@@ -21,6 +21,7 @@ td-AmsGrad contenders keep at least 0.97x the fps of ``sbx-adam``.
 ``--part train`` times the training alone, where the optimizer runs: ``--steps`` calls of
 ``model.train(gradient_steps=1, ...)`` per contender per round, as ``learn`` makes one per environment
 step, each waited for until its result is computed; the rates are then train calls per second.
+There ``td-amsgrad+callback`` counts its replacements as in ``learn``, and its callback does not act.
 
     python benchmarks/sbx_throughput.py                                  # 9 rounds x 2000 steps
     python benchmarks/sbx_throughput.py --rounds 3 --steps 300 --output /tmp/sbx_throughput.md
@@ -70,7 +71,8 @@ def make_model(name: str, *, learning_starts: int, seed: int) -> Any:
     :param seed: seed of the agent and its environment
     :return: the agent
     """
-    policy_kwargs = {} if name == BASELINE else dict(optimizer_class=jx.td_amsgrad)
+    optimizer_kwargs = dict(track_replacements=name == TD_CALLBACK)
+    policy_kwargs = {} if name == BASELINE else dict(optimizer_class=jx.td_amsgrad, optimizer_kwargs=optimizer_kwargs)
     model = sbx.SAC(
         "MlpPolicy",
         ENV_ID,
@@ -80,7 +82,7 @@ def make_model(name: str, *, learning_starts: int, seed: int) -> Any:
         seed=seed,
     )
     if name != BASELINE:
-        jx.swap_entropy_optimizer(model, jx.td_amsgrad)
+        jx.swap_entropy_optimizer(model, jx.td_amsgrad, **optimizer_kwargs)
     return model
 
 
@@ -205,7 +207,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "",
     ]
     print("\n".join(report), flush=True)
-    names = (BASELINE, TD, TD_CALLBACK) if args.part == "learn" else (BASELINE, TD)  # the callbacks act in learn only
+    names = (BASELINE, TD, TD_CALLBACK)
     models = {}
     for name in names:
         models[name] = make_model(name, learning_starts=args.learning_starts, seed=args.seed)

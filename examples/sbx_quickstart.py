@@ -22,8 +22,11 @@ def main() -> None:
     parser.add_argument("--output", default="sbx_sac_td_amsgrad", help="where the agent is saved (.zip)")
     args = parser.parse_args()
 
-    model = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(optimizer_class=td_amsgrad), verbose=1, seed=0)
-    swap_entropy_optimizer(model, td_amsgrad)  # SBX hard-codes optax.adam for the entropy coefficient
+    # track_replacements=True: the optimizer states count the v_max replacements that the callback logs
+    policy_kwargs = dict(optimizer_class=td_amsgrad, optimizer_kwargs=dict(track_replacements=True))
+    model = SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=policy_kwargs, verbose=1, seed=0)
+    # SBX hard-codes optax.adam for the entropy coefficient
+    swap_entropy_optimizer(model, td_amsgrad, track_replacements=True)
     model.learn(args.steps, callback=VmaxReplacementCallback(log_freq=1000), log_interval=10)
     model.save(args.output)
 

@@ -8,6 +8,7 @@ saved and loaded with the agent, so a loaded agent continues with the optimizers
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -84,6 +85,9 @@ class VmaxReplacementCallback(BaseCallback):
     counted (every ``track_every``-th, as the optimizer was built) since the logger last wrote the key
     out. The counts are part of the optimizer state, updated inside the jitted step; the callback reads
     them every ``log_freq`` environment steps (a copy of a few scalars to the host) and when training ends.
+    The optimizers count only when built with ``track_replacements=True`` (off by default, as in torch,
+    where the torch callback turns it on; an optax state's layout is fixed when it is built): without one
+    that counts, the callback warns when training starts.
 
     :param log_freq: record every this many environment steps
     :param verbose: 1 prints the optimizers found when training starts
@@ -107,11 +111,19 @@ class VmaxReplacementCallback(BaseCallback):
         return readings
 
     def _on_training_start(self) -> None:
-        self._readings = {key: reading for found in self._read().values() for key, reading in found}
+        found = self._read()
+        self._readings = {key: reading for readings in found.values() for key, reading in readings}
         self._undumped = {}
         self._last_record = self.num_timesteps
+        if not found:
+            warnings.warn(
+                f"VmaxReplacementCallback: no optimizer of this {type(self.model).__name__} counts v_max replacements, "
+                "so no rate is logged; build the sb3_damsgrad.optax optimizers with "
+                "optimizer_kwargs=dict(track_replacements=True) (and swap_entropy_optimizer(..., track_replacements=True))",
+                stacklevel=2,
+            )
         if self.verbose >= 1:
-            print(f"VmaxReplacementCallback: tracking {sorted(self._read()) or 'no counting d-AmsGrad optimizer'}")
+            print(f"VmaxReplacementCallback: tracking {sorted(found) or 'no counting d-AmsGrad optimizer'}")
 
     def _on_step(self) -> bool:
         if self.num_timesteps - self._last_record >= self.log_freq:

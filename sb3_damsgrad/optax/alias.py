@@ -11,6 +11,12 @@ Each is a function of ``learning_rate`` and the hyperparameters that returns an
 The presets only change the defaults of ``b3`` and ``k_dof``, as the torch presets
 (:data:`sb3_damsgrad.optim.presets.PRESET_DEFAULTS`) do; :func:`plain_adam` and :func:`t_adam` take
 ``b3 = b2`` unless given one.
+
+``k_dof`` and ``weight_decay`` default to ``None`` (the preset's value, and 0) rather than to numbers:
+:func:`optax.inject_hyperparams`, which SBX wraps every ``optimizer_class`` in, injects each numeric
+argument, defaults included, as a traced array. A ``None`` stays a Python value, so the compiled step knows
+whether it runs t-Adam's momentum and weight decay at all, instead of choosing at run time (a
+``lax.cond``) and adding ``0 * theta`` to every gradient.
 """
 
 from __future__ import annotations
@@ -70,10 +76,10 @@ def damsgrad(
     b2: float = 0.999,
     b3: float = 0.99999,
     eps: float = 1e-8,
-    weight_decay: float = 0.0,
-    k_dof: float = math.inf,
+    weight_decay: float | None = None,
+    k_dof: float | None = None,
     *,
-    track_replacements: bool = True,
+    track_replacements: bool = False,
     track_every: int = 10,
 ) -> optax.GradientTransformation:
     """d-AmsGrad (Kobayashi): AMSGrad whose maximum second momentum decays by ``b3`` per step.
@@ -86,12 +92,17 @@ def damsgrad(
     :param b2: decay rate of the second momentum, in [0, 1)
     :param b3: decay rate of the maximum second momentum, in [0, 1]
     :param eps: term added to the denominator, and to ``v`` in t-Adam's distance
-    :param weight_decay: L2 penalty added to the update before the moments, as torch's ``weight_decay``
-    :param k_dof: t-Adam's degrees of freedom per element; ``math.inf`` gives the usual momentum
-    :param track_replacements: count the ``v_max`` replacements in the state (see ``scale_by_damsgrad``)
+    :param weight_decay: L2 penalty added to the update before the moments, as torch's ``weight_decay``;
+        ``None`` is 0
+    :param k_dof: t-Adam's degrees of freedom per element; ``math.inf`` gives the usual momentum; ``None``
+        is the preset's value (``math.inf`` here)
+    :param track_replacements: count the ``v_max`` replacements in the state (see ``scale_by_damsgrad``),
+        for :class:`~sb3_damsgrad.optax.VmaxReplacementCallback`; off by default, as in the torch class
     :param track_every: count them on every this many steps only
     :raises ValueError: naming the first invalid hyperparameter
     """
+    weight_decay = 0.0 if weight_decay is None else weight_decay
+    k_dof = math.inf if k_dof is None else k_dof
     _check_learning_rate(learning_rate)
     check_hyperparameters(b1, b2, b3, eps, k_dof, weight_decay)
     return optax.chain(
@@ -107,10 +118,10 @@ def plain_adam(
     b2: float = 0.999,
     b3: float | None = None,
     eps: float = 1e-8,
-    weight_decay: float = 0.0,
-    k_dof: float = math.inf,
+    weight_decay: float | None = None,
+    k_dof: float | None = None,
     *,
-    track_replacements: bool = True,
+    track_replacements: bool = False,
     track_every: int = 10,
 ) -> optax.GradientTransformation:
     """Adam (``b3 = b2``) with the replacement counts; it steps as torch's Adam does. Arguments: :func:`damsgrad`'s."""
@@ -126,10 +137,10 @@ def amsgrad(
     b2: float = 0.999,
     b3: float = 1.0,
     eps: float = 1e-8,
-    weight_decay: float = 0.0,
-    k_dof: float = math.inf,
+    weight_decay: float | None = None,
+    k_dof: float | None = None,
     *,
-    track_replacements: bool = True,
+    track_replacements: bool = False,
     track_every: int = 10,
 ) -> optax.GradientTransformation:
     """AMSGrad (``b3 = 1``) in torch's convention (the maximum of the raw ``v``, unlike :func:`optax.amsgrad`).
@@ -145,14 +156,15 @@ def t_adam(
     b2: float = 0.999,
     b3: float | None = None,
     eps: float = 1e-8,
-    weight_decay: float = 0.0,
-    k_dof: float = 1.0,
+    weight_decay: float | None = None,
+    k_dof: float | None = None,
     *,
-    track_replacements: bool = True,
+    track_replacements: bool = False,
     track_every: int = 10,
 ) -> optax.GradientTransformation:
     """t-Adam: Student-t first momentum (``k_dof = 1``), ``b3 = b2``. Arguments: :func:`damsgrad`'s."""
     b3 = b2 if b3 is None else b3
+    k_dof = 1.0 if k_dof is None else k_dof
     return damsgrad(
         learning_rate, b1, b2, b3, eps, weight_decay, k_dof, track_replacements=track_replacements, track_every=track_every
     )
@@ -164,13 +176,14 @@ def t_amsgrad(
     b2: float = 0.999,
     b3: float = 1.0,
     eps: float = 1e-8,
-    weight_decay: float = 0.0,
-    k_dof: float = 1.0,
+    weight_decay: float | None = None,
+    k_dof: float | None = None,
     *,
-    track_replacements: bool = True,
+    track_replacements: bool = False,
     track_every: int = 10,
 ) -> optax.GradientTransformation:
     """t-AmsGrad: t-Adam's momentum (``k_dof = 1``) with AMSGrad (``b3 = 1``). Arguments: :func:`damsgrad`'s."""
+    k_dof = 1.0 if k_dof is None else k_dof
     return damsgrad(
         learning_rate, b1, b2, b3, eps, weight_decay, k_dof, track_replacements=track_replacements, track_every=track_every
     )
@@ -182,14 +195,15 @@ def td_amsgrad(
     b2: float = 0.999,
     b3: float = 0.99999,
     eps: float = 1e-8,
-    weight_decay: float = 0.0,
-    k_dof: float = 1.0,
+    weight_decay: float | None = None,
+    k_dof: float | None = None,
     *,
-    track_replacements: bool = True,
+    track_replacements: bool = False,
     track_every: int = 10,
 ) -> optax.GradientTransformation:
     """td-AmsGrad, the paper's proposal: t-Adam's momentum (``k_dof = 1``) with d-AmsGrad (``b3 = 0.99999``).
     Arguments: :func:`damsgrad`'s."""
+    k_dof = 1.0 if k_dof is None else k_dof
     return damsgrad(
         learning_rate, b1, b2, b3, eps, weight_decay, k_dof, track_replacements=track_replacements, track_every=track_every
     )

@@ -58,9 +58,10 @@ def test_agent_trains_with_a_preset_and_loads_its_optimizers_exactly(algo: str, 
     env_id, kwargs, labels = AGENTS[algo]
     cls = getattr(sbx, algo)
     net_arch = [8] if algo != "CrossQ" else dict(pi=[8], qf=[8])
-    model = cls("MlpPolicy", env_id, policy_kwargs=dict(optimizer_class=jx.td_amsgrad, net_arch=net_arch), seed=0, **kwargs)
+    policy_kwargs = dict(optimizer_class=jx.td_amsgrad, optimizer_kwargs=dict(track_replacements=True), net_arch=net_arch)
+    model = cls("MlpPolicy", env_id, policy_kwargs=policy_kwargs, seed=0, **kwargs)
     if "ent_coef" in labels:
-        jx.swap_entropy_optimizer(model, jx.td_amsgrad)
+        jx.swap_entropy_optimizer(model, jx.td_amsgrad, track_replacements=True)
     model.learn(64)
     trained = counts(model)
     assert set(trained) == labels and all(all(c > 0 for c in v) for v in trained.values())
@@ -76,12 +77,14 @@ def test_sac_continues_after_loading_and_the_callback_logs_the_torch_keys(tmp_pa
     model = sbx.SAC(
         "MlpPolicy",
         "Pendulum-v1",
-        policy_kwargs=dict(optimizer_class=jx.td_amsgrad, optimizer_kwargs=dict(track_every=1), net_arch=[8]),
+        policy_kwargs=dict(
+            optimizer_class=jx.td_amsgrad, optimizer_kwargs=dict(track_replacements=True, track_every=1), net_arch=[8]
+        ),
         learning_starts=20,
         seed=0,
     )
     ent_coef = jax.tree.leaves(model.ent_coef_state.params)
-    jx.swap_entropy_optimizer(model, "td-amsgrad", track_every=1)
+    jx.swap_entropy_optimizer(model, "td-amsgrad", track_replacements=True, track_every=1)
     assert all(np.array_equal(a, b) for a, b in zip(ent_coef, jax.tree.leaves(model.ent_coef_state.params)))
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
     model.learn(80, callback=jx.VmaxReplacementCallback(log_freq=30))
@@ -115,3 +118,10 @@ def test_swap_entropy_optimizer_refuses_agents_without_one_and_bad_hyperparamete
 def test_callback_rejects_a_bad_log_freq() -> None:
     with pytest.raises(ValueError, match="Invalid log_freq=0"):
         jx.VmaxReplacementCallback(log_freq=0)
+
+
+def test_callback_warns_when_no_optimizer_counts() -> None:
+    """The presets count nothing by default (as torch's): the callback says how to make them count."""
+    model = sbx.SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(optimizer_class=jx.td_amsgrad, net_arch=[8]), seed=0)
+    with pytest.warns(UserWarning, match="track_replacements=True"):
+        model.learn(2, callback=jx.VmaxReplacementCallback(log_freq=1))

@@ -93,16 +93,19 @@ def test_matches_the_torch_optimizer_on_every_preset(name: str, precision: str) 
         assert_close(t_weights, {k: optimizer.state[t]["t_weight"].numpy() for k, t in tensors.items()}, rtol * 10)
 
 
+@pytest.mark.parametrize("given", [False, True])
 @pytest.mark.parametrize("name", ["d-amsgrad", "td-amsgrad", "adam"])
-def test_inject_hyperparams_matches_the_direct_transformation(name: str) -> None:
-    """Injected, every numeric argument (k_dof included) is traced; in float64 it steps as the direct build."""
+def test_inject_hyperparams_matches_the_direct_transformation(name: str, given: bool) -> None:
+    """Injected, every numeric argument is traced (k_dof and weight_decay too where given, the momentum then
+    picked at run time); in float64 it steps as the direct build."""
     with jax.enable_x64(True):
         params, grads = gradient_sequence(15, np.dtype("float64"), seed=1)
         direct, _ = run_jax(jx.preset(name)(learning_rate=3e-3), params, grads)
-        injected_tx = optax.inject_hyperparams(jx.preset(name))(learning_rate=3e-3)
+        given_kwargs = dict(k_dof=1.0 if name.startswith("t") else math.inf, weight_decay=0.0) if given else {}
+        injected_tx = optax.inject_hyperparams(jx.preset(name))(learning_rate=3e-3, **given_kwargs)
         injected, state = run_jax(injected_tx, params, grads)
         assert_close(injected, direct, 1e-13)
-        assert set(state.hyperparams) >= {"learning_rate", "b1", "b2", "eps", "k_dof", "track_every"}
+        assert set(state.hyperparams) >= {"learning_rate", "b1", "b2", "eps", "track_every", *given_kwargs}
 
 
 def test_inject_hyperparams_in_float32_rounds_the_hyperparameters_to_float32() -> None:
@@ -116,10 +119,11 @@ def test_inject_hyperparams_in_float32_rounds_the_hyperparameters_to_float32() -
 
 
 def test_changing_an_injected_k_dof_switches_the_momentum_at_run_time() -> None:
-    """k_dof = inf in the injected hyperparams takes the plain momentum branch of the same jitted step."""
+    """A k_dof given to inject_hyperparams is injected: set to inf in the state, it takes the plain momentum
+    branch of the same jitted step."""
     with jax.enable_x64(True):
         params, grads = gradient_sequence(10, np.dtype("float64"), seed=3)
-        tx = optax.inject_hyperparams(jx.td_amsgrad)(learning_rate=1e-2)
+        tx = optax.inject_hyperparams(jx.td_amsgrad)(learning_rate=1e-2, k_dof=1.0)
         state = tx.init(jax.tree.map(jnp.asarray, params))
         state.hyperparams["k_dof"] = jnp.asarray(math.inf)
         update = jax.jit(tx.update)
@@ -162,7 +166,7 @@ def test_replacement_counts_match_the_torch_optimizer() -> None:
     """Counted on every step (track_every=1), the replaced elements are torch's over the same steps."""
     params, grads = gradient_sequence(20, np.dtype("float64"), seed=5)
     with jax.enable_x64(True):
-        _, state = run_jax(jx.td_amsgrad(learning_rate=1e-2, track_every=1), params, grads)
+        _, state = run_jax(jx.td_amsgrad(learning_rate=1e-2, track_replacements=True, track_every=1), params, grads)
         tensors = {k: torch.tensor(v, requires_grad=True) for k, v in params.items()}
         optimizer = torch_preset("td-amsgrad")(list(tensors.values()), lr=1e-2, foreach=False, fused=False)
         optimizer.track_replacements = True
@@ -180,9 +184,9 @@ def test_replacement_counts_match_the_torch_optimizer() -> None:
 
 def test_track_every_counts_only_those_steps() -> None:
     params, grads = gradient_sequence(23, np.dtype("float32"), seed=6)
-    _, every = run_jax(jx.damsgrad(learning_rate=1e-2, track_every=1), params, grads[:20])
-    _, tenth = run_jax(jx.damsgrad(learning_rate=1e-2, track_every=10), params, grads)
-    _, off = run_jax(jx.damsgrad(learning_rate=1e-2, track_replacements=False), params, grads)
+    _, every = run_jax(jx.damsgrad(learning_rate=1e-2, track_replacements=True, track_every=1), params, grads[:20])
+    _, tenth = run_jax(jx.damsgrad(learning_rate=1e-2, track_replacements=True, track_every=10), params, grads)
+    _, off = run_jax(jx.damsgrad(learning_rate=1e-2), params, grads)  # off by default, as in torch
     (reading,) = jx.replacement_counts(tenth)
     assert reading.count == 23 and reading.counted == 2
     assert jx.replacement_counts(off) == [] and damsgrad_state(off).replaced == ()
@@ -265,3 +269,19 @@ def test_presets_by_name_and_their_defaults() -> None:
         state = damsgrad_state(jx.preset(name)().update(grads, jx.preset(name)().init(params), params)[1])
         if name in ("adam", "t-adam"):  # b3 = b2: v_max is v
             np.testing.assert_array_equal(state.nu_max["w"], state.nu["w"])
+
+
+@pytest.mark.parametrize("name", sorted(jx.PRESETS))
+def test_presets_under_inject_hyperparams_compile_their_momentum_statically(name: str) -> None:
+    """SBX injects every numeric argument: the defaults of k_dof and weight_decay (None) stay static, so the
+    step has no run-time choice of momentum (lax.cond) and no weight-decay term; a given k_dof is injected."""
+    params = {"w": jnp.ones((3, 4)), "b": jnp.zeros(4)}
+    tx = optax.inject_hyperparams(jx.preset(name))(learning_rate=1e-3)
+    state = tx.init(params)
+    assert set(state.hyperparams) == {"learning_rate", "b1", "b2", "b3", "eps", "track_every"} - (
+        {"b3"} if name in ("adam", "t-adam") else set()
+    )
+    jaxpr = str(jax.make_jaxpr(lambda g, s: tx.update(g, s, params))(params, state))  # nested jaxprs printed too
+    assert " cond[" not in jaxpr and "mul" in jaxpr
+    injected = optax.inject_hyperparams(jx.preset(name))(learning_rate=1e-3, k_dof=2.0)
+    assert "k_dof" in injected.init(params).hyperparams
