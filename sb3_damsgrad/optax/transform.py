@@ -257,7 +257,7 @@ def scale_by_damsgrad(
     eps: float = 1e-8,
     k_dof: float = math.inf,
     *,
-    track_replacements: bool = True,
+    track_replacements: bool = False,
     track_every: int = 10,
 ) -> optax.GradientTransformation:
     """Rescale updates by d-AmsGrad's (and td-AmsGrad's) step direction, in torch's convention.
@@ -273,10 +273,11 @@ def scale_by_damsgrad(
     :param eps: term added to the denominator, and to ``v`` in t-Adam's distance
     :param k_dof: t-Adam's degrees of freedom per element, > 0; ``math.inf`` gives the usual momentum
     :param track_replacements: count, per leaf, the elements whose ``v_max`` was replaced by ``v``
-        (read by :func:`~sb3_damsgrad.optax.replacement_counts` and the SBX callback)
-    :param track_every: count on every this many steps only (``count % track_every == 0``): counting
-        reads ``v`` and ``v_max`` once more, about a quarter of the update's memory traffic on the
-        steps it runs, so the default 10 costs a few percent; the rates are exact over the counted steps
+        (read by :func:`~sb3_damsgrad.optax.replacement_counts` and the SBX callback); off by default, as
+        in the torch class
+    :param track_every: count on every this many steps only (``count % track_every == 0``, a
+        ``lax.cond``): counting reads ``v`` and ``v_max`` once more, about a quarter of the update's memory
+        traffic on the steps it runs; the rates are exact over the counted steps
     :raises ValueError: naming the first invalid hyperparameter, when it is built (concrete values)
         or, for ``k_dof`` too large for a leaf's size, at ``init``
     """
