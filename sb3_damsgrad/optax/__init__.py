@@ -18,7 +18,13 @@ except ModuleNotFoundError as error:  # pragma: no cover - exercised where the e
     raise MissingExtraError("jax", error.name or "jax", "sb3_damsgrad.optax") from error
 
 from sb3_damsgrad.optax.alias import PRESETS, amsgrad, damsgrad, plain_adam, preset, t_adam, t_amsgrad, td_amsgrad
-from sb3_damsgrad.optax.replacements import ReplacementReading, replacement_counts, replacement_states, replacements_between
+from sb3_damsgrad.optax.replacements import (
+    ReplacementReading,
+    damsgrad_states,
+    replacement_counts,
+    replacement_states,
+    replacements_between,
+)
 from sb3_damsgrad.optax.transform import ScaleByDAmsGradState, scale_by_damsgrad
 
 #: the SBX glue, imported on first use (it imports stable-baselines3, and with it torch)
@@ -32,6 +38,7 @@ __all__ = [
     "agent_train_states",
     "amsgrad",
     "damsgrad",
+    "damsgrad_states",
     "plain_adam",
     "preset",
     "replacement_counts",

@@ -12,11 +12,17 @@ import warnings
 from collections.abc import Callable
 from typing import Any
 
+import jax
 import optax
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_damsgrad.optax.alias import preset
-from sb3_damsgrad.optax.replacements import ReplacementReading, replacement_counts, replacements_between
+from sb3_damsgrad.optax.replacements import (
+    ReplacementReading,
+    damsgrad_states,
+    replacement_counts,
+    replacements_between,
+)
 
 __all__ = ["VmaxReplacementCallback", "agent_train_states", "swap_entropy_optimizer"]
 
@@ -86,8 +92,8 @@ class VmaxReplacementCallback(BaseCallback):
     out. The counts are part of the optimizer state, updated inside the jitted step; the callback reads
     them every ``log_freq`` environment steps (a copy of a few scalars to the host) and when training ends.
     The optimizers count only when built with ``track_replacements=True`` (off by default, as in torch,
-    where the torch callback turns it on; an optax state's layout is fixed when it is built): without one
-    that counts, the callback warns when training starts.
+    where the torch callback turns it on; an optax state's layout is fixed when it is built): where a
+    d-AmsGrad optimizer does not count, or none does, the callback warns when training starts.
 
     :param log_freq: record every this many environment steps
     :param verbose: 1 prints the optimizers found when training starts
@@ -110,16 +116,27 @@ class VmaxReplacementCallback(BaseCallback):
                     readings.setdefault(label, []).append(((name, index), reading))
         return readings
 
+    def _uncounted(self) -> set[str]:
+        """The labels with a d-AmsGrad optimizer state built without ``track_replacements=True``."""
+        return {
+            label
+            for label, places in agent_train_states(self.model).items()
+            for owner, name in places
+            if any(not jax.tree.leaves(node.replaced) for node in damsgrad_states(getattr(owner, name).opt_state))
+        }
+
     def _on_training_start(self) -> None:
         found = self._read()
         self._readings = {key: reading for readings in found.values() for key, reading in readings}
         self._undumped = {}
         self._last_record = self.num_timesteps
-        if not found:
+        uncounted = sorted(label for label in self._uncounted() if label not in found)
+        if uncounted or not found:
+            which = f"the d-AmsGrad optimizers of {uncounted} do" if uncounted else "no optimizer of this agent does"
             warnings.warn(
-                f"VmaxReplacementCallback: no optimizer of this {type(self.model).__name__} counts v_max replacements, "
-                "so no rate is logged; build the sb3_damsgrad.optax optimizers with "
-                "optimizer_kwargs=dict(track_replacements=True) (and swap_entropy_optimizer(..., track_replacements=True))",
+                f"VmaxReplacementCallback: {which} not count v_max replacements, so no rate is logged for them; build "
+                "them with optimizer_kwargs=dict(track_replacements=True) (the entropy coefficient's: "
+                "swap_entropy_optimizer(model, ..., track_replacements=True))",
                 stacklevel=2,
             )
         if self.verbose >= 1:

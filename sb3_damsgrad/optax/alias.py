@@ -13,8 +13,8 @@ The presets only change the defaults of ``b3`` and ``k_dof``, as the torch prese
 ``b3 = b2`` unless given one.
 
 ``k_dof`` and ``weight_decay`` default to ``None`` (the preset's value, and 0) rather than to numbers:
-:func:`optax.inject_hyperparams`, which SBX wraps every ``optimizer_class`` in, injects each numeric
-argument, defaults included, as a traced array. A ``None`` stays a Python value, so the compiled step knows
+:func:`optax.inject_hyperparams`, which SBX's SAC, TQC and PPO wrap ``optimizer_class`` in, injects each
+numeric argument, defaults included, as a traced array. A ``None`` stays a Python value, so the compiled step knows
 whether it runs t-Adam's momentum and weight decay at all, instead of choosing at run time (a
 ``lax.cond``) and adding ``0 * theta`` to every gradient.
 """
@@ -124,7 +124,8 @@ def plain_adam(
     track_replacements: bool = False,
     track_every: int = 10,
 ) -> optax.GradientTransformation:
-    """Adam (``b3 = b2``) with the replacement counts; it steps as torch's Adam does. Arguments: :func:`damsgrad`'s."""
+    """Adam (``b3 = b2``), with the optional replacement counts (``track_replacements=True``); it steps as
+    torch's Adam does. Arguments: :func:`damsgrad`'s."""
     b3 = b2 if b3 is None else b3
     return damsgrad(
         learning_rate, b1, b2, b3, eps, weight_decay, k_dof, track_replacements=track_replacements, track_every=track_every

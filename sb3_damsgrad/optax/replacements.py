@@ -13,7 +13,7 @@ import numpy as np
 
 from sb3_damsgrad.optax.transform import ScaleByDAmsGradState
 
-__all__ = ["ReplacementReading", "replacement_counts", "replacement_states", "replacements_between"]
+__all__ = ["ReplacementReading", "damsgrad_states", "replacement_counts", "replacement_states", "replacements_between"]
 
 
 class ReplacementReading(NamedTuple):
@@ -31,14 +31,22 @@ class ReplacementReading(NamedTuple):
     sizes: np.ndarray
 
 
-def replacement_states(opt_state: Any) -> list[ScaleByDAmsGradState]:
-    """The :class:`ScaleByDAmsGradState` nodes of an optimizer state that count replacements, in tree order
-    (inside ``optax.chain``, ``optax.inject_hyperparams`` or any other wrapper).
+def damsgrad_states(opt_state: Any) -> list[ScaleByDAmsGradState]:
+    """The :class:`ScaleByDAmsGradState` nodes of an optimizer state, in tree order (inside ``optax.chain``,
+    ``optax.inject_hyperparams`` or any other wrapper).
 
     :param opt_state: an optax optimizer state
     """
     nodes = jax.tree.leaves(opt_state, is_leaf=lambda node: isinstance(node, ScaleByDAmsGradState))
-    return [node for node in nodes if isinstance(node, ScaleByDAmsGradState) and jax.tree.leaves(node.replaced)]
+    return [node for node in nodes if isinstance(node, ScaleByDAmsGradState)]
+
+
+def replacement_states(opt_state: Any) -> list[ScaleByDAmsGradState]:
+    """The :class:`ScaleByDAmsGradState` nodes of an optimizer state that count replacements, in tree order.
+
+    :param opt_state: an optax optimizer state
+    """
+    return [node for node in damsgrad_states(opt_state) if jax.tree.leaves(node.replaced)]
 
 
 def replacement_counts(opt_state: Any) -> list[ReplacementReading]:

@@ -83,6 +83,8 @@ def _is_number(value: Any) -> bool:
 
 def _check(name: str, value: Any, low: float, high: float, *, high_open: bool, rule: str) -> None:
     """Raise a ``ValueError`` naming ``name`` unless the concrete ``value`` lies in [low, high) or [low, high]."""
+    if value is None:
+        raise ValueError(f"Invalid {name}=None: it must be a number; {rule}")
     number = concrete(value)
     if number is None:  # traced: checked where it was concrete (at init), never inside jit
         return
@@ -107,7 +109,7 @@ def check_hyperparameters(b1: Any, b2: Any, b3: Any, eps: Any, k_dof: Any, weigh
     _check("b3", b3, 0.0, 1.0, high_open=False, rule="it must lie in [0, 1]")
     _check("eps", eps, 0.0, math.inf, high_open=True, rule="it must be finite and >= 0")
     number = concrete(k_dof)
-    if number is not None and not (_is_number(number) and number > 0.0):
+    if k_dof is None or (number is not None and not (_is_number(number) and number > 0.0)):
         raise ValueError(f"Invalid k_dof={k_dof!r}: it must be > 0 (math.inf for the usual momentum)")
     _check("weight_decay", weight_decay, 0.0, math.inf, high_open=True, rule="it must be finite and >= 0")
 
@@ -255,7 +257,7 @@ def scale_by_damsgrad(
     b2: float = 0.999,
     b3: float = 0.99999,
     eps: float = 1e-8,
-    k_dof: float = math.inf,
+    k_dof: float | None = None,
     *,
     track_replacements: bool = False,
     track_every: int = 10,
@@ -271,7 +273,9 @@ def scale_by_damsgrad(
     :param b2: decay rate of the second momentum, in [0, 1)
     :param b3: decay rate of the maximum second momentum, in [0, 1]
     :param eps: term added to the denominator, and to ``v`` in t-Adam's distance
-    :param k_dof: t-Adam's degrees of freedom per element, > 0; ``math.inf`` gives the usual momentum
+    :param k_dof: t-Adam's degrees of freedom per element, > 0; ``math.inf`` gives the usual momentum, as
+        ``None`` does (the default: a ``None`` stays static under ``optax.inject_hyperparams``, a number is
+        traced there and the momentum is then chosen at run time)
     :param track_replacements: count, per leaf, the elements whose ``v_max`` was replaced by ``v``
         (read by :func:`~sb3_damsgrad.optax.replacement_counts` and the SBX callback); off by default, as
         in the torch class
@@ -281,6 +285,7 @@ def scale_by_damsgrad(
     :raises ValueError: naming the first invalid hyperparameter, when it is built (concrete values)
         or, for ``k_dof`` too large for a leaf's size, at ``init``
     """
+    k_dof = math.inf if k_dof is None else k_dof
     check_hyperparameters(b1, b2, b3, eps, k_dof)
     if not isinstance(track_replacements, (bool, np.bool_)):
         raise ValueError(f"Invalid track_replacements={track_replacements!r}: it must be True or False")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import warnings
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -87,7 +88,9 @@ def test_sac_continues_after_loading_and_the_callback_logs_the_torch_keys(tmp_pa
     jx.swap_entropy_optimizer(model, "td-amsgrad", track_replacements=True, track_every=1)
     assert all(np.array_equal(a, b) for a, b in zip(ent_coef, jax.tree.leaves(model.ent_coef_state.params)))
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
-    model.learn(80, callback=jx.VmaxReplacementCallback(log_freq=30))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # every optimizer counts: the callback has nothing to warn of
+        model.learn(80, callback=jx.VmaxReplacementCallback(log_freq=30))
     rows = list(csv.DictReader((tmp_path / "log" / "progress.csv").open()))
     keys = {f"damsgrad/{label}_replacement_rate" for label in ("actor", "critic", "ent_coef")}
     assert keys <= set(rows[-1])
@@ -123,5 +126,14 @@ def test_callback_rejects_a_bad_log_freq() -> None:
 def test_callback_warns_when_no_optimizer_counts() -> None:
     """The presets count nothing by default (as torch's): the callback says how to make them count."""
     model = sbx.SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=dict(optimizer_class=jx.td_amsgrad, net_arch=[8]), seed=0)
-    with pytest.warns(UserWarning, match="track_replacements=True"):
+    with pytest.warns(UserWarning, match=r"of \['actor', 'critic'\] do not count.*track_replacements=True"):
+        model.learn(2, callback=jx.VmaxReplacementCallback(log_freq=1))
+
+
+def test_callback_warns_naming_the_optimizer_that_does_not_count() -> None:
+    """Actor and critic count, the swapped entropy optimizer was built without counting: it is named."""
+    policy_kwargs = dict(optimizer_class=jx.td_amsgrad, optimizer_kwargs=dict(track_replacements=True), net_arch=[8])
+    model = sbx.SAC("MlpPolicy", "Pendulum-v1", policy_kwargs=policy_kwargs, seed=0)
+    jx.swap_entropy_optimizer(model, jx.td_amsgrad)
+    with pytest.warns(UserWarning, match=r"of \['ent_coef'\] do not count"):
         model.learn(2, callback=jx.VmaxReplacementCallback(log_freq=1))

@@ -182,6 +182,12 @@ def test_replacement_counts_match_the_torch_optimizer() -> None:
         assert int(n) == counts[id(tensors[key])].replaced, key
 
 
+def test_scale_by_damsgrad_counts_only_when_asked() -> None:
+    params = {"w": jnp.zeros(3)}
+    assert jx.scale_by_damsgrad().init(params).replaced == ()
+    assert len(jax.tree.leaves(jx.scale_by_damsgrad(track_replacements=True).init(params).replaced)) == 1
+
+
 def test_track_every_counts_only_those_steps() -> None:
     params, grads = gradient_sequence(23, np.dtype("float32"), seed=6)
     _, every = run_jax(jx.damsgrad(learning_rate=1e-2, track_replacements=True, track_every=1), params, grads[:20])
@@ -238,6 +244,8 @@ def test_any_pytree_and_no_host_sync_in_update() -> None:
         (dict(weight_decay=-0.1), "weight_decay"),
         (dict(track_every=0), "track_every"),
         (dict(track_replacements="yes"), "track_replacements"),
+        (dict(b1=None), "b1"),
+        (dict(b3=None), "b3"),
         (dict(b3=jnp.asarray(2.0)), "b3"),
     ],
 )
@@ -281,7 +289,8 @@ def test_presets_under_inject_hyperparams_compile_their_momentum_statically(name
     assert set(state.hyperparams) == {"learning_rate", "b1", "b2", "b3", "eps", "track_every"} - (
         {"b3"} if name in ("adam", "t-adam") else set()
     )
-    jaxpr = str(jax.make_jaxpr(lambda g, s: tx.update(g, s, params))(params, state))  # nested jaxprs printed too
-    assert " cond[" not in jaxpr and "mul" in jaxpr
+    jaxpr = str(jax.make_jaxpr(lambda g, s: tx.update(g, s))(params, state))  # nested jaxprs printed too
+    assert " cond[" not in jaxpr  # no params given: a traced weight_decay would have refused the update
+    assert ("reduce_sum" in jaxpr) == name.startswith("t")  # t-Adam's reduction, in the t-presets only
     injected = optax.inject_hyperparams(jx.preset(name))(learning_rate=1e-3, k_dof=2.0)
     assert "k_dof" in injected.init(params).hyperparams
