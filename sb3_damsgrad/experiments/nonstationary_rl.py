@@ -31,7 +31,16 @@ import yaml
 
 from sb3_damsgrad.envs import TASKS, task_schedule
 
-__all__ = ["check_schedule", "load_episodes", "main", "phase_report", "phase_scores", "run_phases", "updates_table"]
+__all__ = [
+    "check_schedule",
+    "load_episodes",
+    "main",
+    "phase_report",
+    "phase_scores",
+    "plotted_optimizer",
+    "run_phases",
+    "updates_table",
+]
 
 KEYS = ["algo", "env", "variant", "seed"]
 REFERENCE = "torch-adam"
@@ -360,6 +369,20 @@ def plot(episodes: pd.DataFrame, rates: pd.DataFrame, scores: pd.DataFrame, sche
     plt.close(fig)
 
 
+def plotted_optimizer(rates: pd.DataFrame) -> str | None:
+    """The optimizer whose replacement rate the figure shows: ``policy`` (PPO, A2C: one optimizer), else
+    ``critic`` (SAC, TD3, TQC: its loss carries the reward's scale), else the first one logged; ``None``
+    where no rate was logged.
+
+    :param rates: one task's rows of ``replacement_rates.csv``
+    """
+    logged = list(dict.fromkeys(rates["optimizer"])) if len(rates) else []
+    for name in ("policy", "critic"):
+        if name in logged:
+            return name
+    return logged[0] if logged else None
+
+
 def _plot_task(axes: Any, task: dict[str, pd.DataFrame], colors: dict[str, Any]) -> None:
     from scipy import stats
 
@@ -373,8 +396,9 @@ def _plot_task(axes: Any, task: dict[str, pd.DataFrame], colors: dict[str, Any])
         label = f"{variant} ({per_seed.shape[1]} seeds)"
         axes[0].plot((iqm.index + 0.5) * width, iqm.to_numpy(), color=colors[variant], label=label)
     rates = task["rates"]
+    optimizer = plotted_optimizer(rates)
     for variant, group in rates.groupby("variant", sort=False) if len(rates) else []:
-        mean = group[group["optimizer"] == "policy"].groupby("timesteps")["rate"].mean()
+        mean = group[group["optimizer"] == optimizer].groupby("timesteps")["rate"].mean()
         axes[1].plot(mean.index, mean.to_numpy(), color=colors.get(variant), label=variant)
     for ax in axes[:2]:
         for k, switch in enumerate(switches):
@@ -383,7 +407,7 @@ def _plot_task(axes: Any, task: dict[str, pd.DataFrame], colors: dict[str, Any])
         ax.set_xlabel("environment steps")
     axes[0].set_ylabel("training episode return, task's units (IQM over seeds)")
     axes[0].legend(fontsize="x-small")
-    axes[1].set_ylabel("policy v_max replacement rate (mean over seeds)")
+    axes[1].set_ylabel(f"{optimizer or 'policy'} v_max replacement rate (mean over seeds)")
     if len(rates):
         axes[1].legend(fontsize="x-small")
     profile = performance_profiles(task["scores"], "train_return", reps=500)

@@ -12,7 +12,7 @@ import yaml
 
 pytest.importorskip("rliable")
 
-from sb3_damsgrad.experiments.nonstationary_rl import check_schedule, phase_report, updates_table
+from sb3_damsgrad.experiments.nonstationary_rl import check_schedule, phase_report, plotted_optimizer, updates_table
 
 ENV = "InvertedPendulumSwingupRewardScaleBulletEnv-v0"
 
@@ -91,3 +91,12 @@ def test_check_schedule_refuses_what_does_not_fit_by_name() -> None:
         check_schedule(ENV, {"n_envs": 8}, ("phase_steps:6250",), 199_999)
     with pytest.raises(ValueError, match=r"takes no env kwargs \['phase_step'\]"):
         check_schedule(ENV, {"n_envs": 8}, ("phase_step:6250",), 200_000)
+
+
+@pytest.mark.parametrize(
+    ("logged", "shown"),
+    [(["policy"], "policy"), (["actor", "critic", "ent_coef"], "critic"), (["q_net"], "q_net"), ([], None)],
+)
+def test_the_figure_shows_the_policy_or_the_critic_rate(logged: list[str], shown: str | None) -> None:
+    rates = pd.DataFrame({"optimizer": logged, "rate": [0.5] * len(logged)})
+    assert plotted_optimizer(rates) == shown
