@@ -35,6 +35,7 @@ __all__ = [
     "check_schedule",
     "load_episodes",
     "main",
+    "paired_difference",
     "phase_report",
     "phase_scores",
     "plotted_optimizer",
@@ -189,7 +190,7 @@ def _rliable(scores: dict[str, np.ndarray], func: Callable[[np.ndarray], np.ndar
     return points, intervals
 
 
-def _paired(a: pd.Series, b: pd.Series, reps: int, seed: int) -> tuple[float, float, float, str]:
+def paired_difference(a: pd.Series, b: pd.Series, reps: int, seed: int) -> tuple[float, float, float, str]:
     """Mean over the common seeds of ``a - b``, its 95% percentile-bootstrap CI, and on how many seeds ``a`` is higher."""
     common = a.index.intersection(b.index).sort_values()
     difference = (a[common] - b[common]).to_numpy(dtype=float)
@@ -238,7 +239,7 @@ def paired_table(scores: pd.DataFrame, column: str, reps: int = 2000, seed: int 
         pairs = [(v, REFERENCE) for v in by_variant if v != REFERENCE and REFERENCE in by_variant]
         pairs += [(v, AMSGRAD) for v in by_variant if v.startswith("d-amsgrad") and AMSGRAD in by_variant]
         for variant, other in pairs:
-            mean, low, high, higher = _paired(by_variant[variant], by_variant[other], reps, seed)
+            mean, low, high, higher = paired_difference(by_variant[variant], by_variant[other], reps, seed)
             rows.append({"algo": algo, "env": env, "phase": phase, "comparison": f"{variant} - {other}",
                          "difference": mean, "ci_low": low, "ci_high": high, "higher_on_seeds": higher})  # fmt: skip
     return pd.DataFrame(rows)
