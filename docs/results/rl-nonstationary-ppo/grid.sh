@@ -22,4 +22,6 @@ for seeds in $(seq 1 "${SEEDS:-10}"); do
   sb3-damsgrad rl "${COMMON[@]}" --envs InvertedPendulumSwingupFixedBulletEnv-v0 \
     --variants torch-adam "d-amsgrad(beta3=0.9995)" \
     --seeds "$seeds" --output-dir "$OUT-fixed" "$@" || exit $?
+  # d-AmsGrad's gain over torch Adam on the task minus its gain on the fixed task, by seed (switch_effect.md)
+  python -m sb3_damsgrad.experiments.switch_effect "$OUT" "$OUT-fixed" > /dev/null || exit $?
 done
