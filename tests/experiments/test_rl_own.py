@@ -188,36 +188,46 @@ def _stop_after(command: list[str], out: Path, finished: int, number: signal.Sig
         return len(_finished(out)) < finished or not training
 
     while waiting() and process.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.05)
+        time.sleep(0.01)
     process.send_signal(number)
     stdout, stderr = process.communicate(timeout=60)
     return subprocess.CompletedProcess(command, process.returncode, stdout, stderr)
+
+
+def _check_stopped(stopped: subprocess.CompletedProcess[str], out: Path, finished: int) -> None:
+    """The grid stopped with the runs done kept and counted, and the run it stopped marked to train again.
+
+    A signal that reaches the grid after the run in flight saved its model (a slow machine can hold
+    the test back that long) leaves that run finished: it counts, and no run is marked.
+    """
+    assert stopped.returncode == 130, stopped.stderr
+    assert "Traceback" not in stopped.stderr
+    done = len(_finished(out))
+    assert done in (finished, finished + 1)
+    message = f"interrupted after {done} of 3 runs; run the same command again to resume"
+    assert stopped.stderr.strip().splitlines()[-1] == message
+    assert not (out / "report.md").exists()
+    marked = [folder for folder in out.glob("runs/sac/TinyReach-v0/td-amsgrad/seed*") if (folder / "INTERRUPTED").exists()]
+    if done == finished:
+        assert len(marked) == 1 and not (marked[0] / "run.json").exists()
+    else:
+        assert not marked
 
 
 def test_a_grid_stopped_by_a_signal_keeps_its_finished_runs_and_resumes(tmp_path: Path) -> None:
     out = tmp_path / "rl"
     command = [sys.executable, "-m", "sb3_damsgrad", *TINY, "--variants", "td-amsgrad", "--seeds", "3", "--steps", "96",
                "--output-dir", str(out)]  # fmt: skip
-    stopped = _stop_after(command, out, 1, signal.SIGINT)  # Ctrl-C
-    assert stopped.returncode == 130, stopped.stderr
-    assert stopped.stderr.strip().splitlines()[-1] == "interrupted after 1 of 3 runs; run the same command again to resume"
-    assert "Traceback" not in stopped.stderr
-    first = _finished(out)
-    assert len(first) == 1 and not (out / "report.md").exists()
-    interrupted = [
-        folder for folder in out.glob("runs/sac/TinyReach-v0/td-amsgrad/seed*") if (folder / "INTERRUPTED").exists()
-    ]
-    assert len(interrupted) == 1 and not (interrupted[0] / "run.json").exists()
-    kept = first[0].stat().st_mtime_ns
+    _check_stopped(_stop_after(command, out, 1, signal.SIGINT), out, 1)  # Ctrl-C
+    first = _finished(out)[0]
+    kept = first.stat().st_mtime_ns
 
-    stopped = _stop_after(command, out, 2, signal.SIGTERM)
-    assert stopped.returncode == 130, stopped.stderr
-    assert stopped.stderr.strip().splitlines()[-1] == "interrupted after 2 of 3 runs; run the same command again to resume"
-    assert first[0].stat().st_mtime_ns == kept
+    _check_stopped(_stop_after(command, out, 2, signal.SIGTERM), out, 2)
+    assert first.stat().st_mtime_ns == kept
 
     done = subprocess.run(command, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    assert first[0].stat().st_mtime_ns == kept and len(_finished(out)) == 3
+    assert first.stat().st_mtime_ns == kept and len(_finished(out)) == 3
     runs = pd.read_csv(out / "runs.csv")
     assert sorted(runs["seed"]) == [0, 1, 2]
     assert not list(out.glob("runs/**/INTERRUPTED"))
