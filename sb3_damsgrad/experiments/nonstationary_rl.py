@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import inspect
 import itertools
 import json
 import math
@@ -91,7 +92,8 @@ def run_phases(info: dict[str, Any]) -> dict[str, Any]:
 
     :param info: the run's ``run.json``
     :return: ``n_envs``, ``switches`` (the run's steps after which each later phase starts), ``phases``,
-        ``rollout_steps`` and ``updates_per_rollout`` (PPO-style agents; ``None`` otherwise)
+        ``rollout_steps`` and ``updates_per_rollout`` (PPO-style agents; ``None`` otherwise), and
+        ``learning_starts`` (off-policy agents: the steps before their first update; ``None`` otherwise)
     """
     args = [str(token) for token in info["args"]]
     schedule = task_schedule(info["env"], _env_kwargs(_flag_values(args, "--env-kwargs")))
@@ -101,6 +103,7 @@ def run_phases(info: dict[str, Any]) -> dict[str, Any]:
     n_envs = int(entry.get("n_envs", 1))
     rollout = int(entry["n_steps"]) * n_envs if "n_steps" in entry and "n_epochs" in entry else None
     updates = int(entry["n_epochs"]) * math.ceil(rollout / int(entry.get("batch_size", 64))) if rollout else None
+    starts = None if rollout else _learning_starts(info["algo"], entry, _flag_values(args, "--hyperparams"))
     return {
         "n_envs": n_envs,
         "switches": schedule.switch_steps(n_envs),
@@ -108,8 +111,21 @@ def run_phases(info: dict[str, Any]) -> dict[str, Any]:
         "values": list(schedule.values),
         "rollout_steps": rollout,
         "updates_per_rollout": updates,
+        "learning_starts": starts,
         "steps": int(args[args.index("-n") + 1]),
     }
+
+
+def _learning_starts(algo: str, entry: dict[str, Any], overrides: Sequence[str]) -> int | None:
+    """The environment steps an off-policy run takes before its first update: its ``--hyperparams``
+    override, else its YAML entry's, else the algorithm's default (``None`` for one that has none)."""
+    given = _env_kwargs(overrides).get("learning_starts", entry.get("learning_starts"))
+    if given is not None:
+        return int(given)
+    from rl_zoo3.utils import ALGOS
+
+    default = inspect.signature(ALGOS[algo]).parameters.get("learning_starts")
+    return None if default is None else int(default.default)
 
 
 def load_episodes(out: Path) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -251,8 +267,8 @@ def updates_table(runs: pd.DataFrame, schedules: pd.DataFrame) -> pd.DataFrame:
 
     The updates of PPO-style agents follow from their rollouts (``n_epochs`` times the batches of a
     rollout, at each rollout's end), whatever resets the optimizer's step counts (Adam-Rel); other
-    agents take the run's ``optimizer_updates`` in proportion to a phase's steps. The last phase
-    holds to the end of the last rollout, which SB3 collects in full.
+    agents take the run's ``optimizer_updates`` in proportion to a phase's steps after
+    ``learning_starts``. The last phase holds to the end of the last rollout, which SB3 collects in full.
 
     :param runs: the grid's ``runs.csv``
     :param schedules: from :func:`load_episodes`
@@ -274,7 +290,9 @@ def updates_table(runs: pd.DataFrame, schedules: pd.DataFrame) -> pd.DataFrame:
             per_phase = [int(((ends > lo) & (ends <= hi)).sum()) * per for lo, hi in itertools.pairwise(bounds)]
         else:
             total = float(these["optimizer_updates"].median())
-            per_phase = [round(total * (hi - lo) / steps) for lo, hi in itertools.pairwise(bounds)]
+            starts = record.get("learning_starts")
+            start = min(int(starts), steps - 1) if pd.notna(starts) else 0  # NaN: not recorded
+            per_phase = [round(total * max(0, hi - max(lo, start)) / (steps - start)) for lo, hi in itertools.pairwise(bounds)]
         timescale = 1 / (1 - b3) if b3 is not None and b3 < 1 else math.inf
         rows.append({"algo": record["algo"], "env": record["env"], "variant": record["variant"],
                      "beta3": "" if b3 is None else f"{b3:.12g}",

@@ -100,3 +100,29 @@ def test_check_schedule_refuses_what_does_not_fit_by_name() -> None:
 def test_the_figure_shows_the_policy_or_the_critic_rate(logged: list[str], shown: str | None) -> None:
     rates = pd.DataFrame({"optimizer": logged, "rate": [0.5] * len(logged)})
     assert plotted_optimizer(rates) == shown
+
+
+@pytest.mark.parametrize(
+    ("entry", "overrides", "starts", "per_phase"),
+    [
+        ({"learning_starts": 1000}, [], 1000, "9000 / 10000 / 10000 / 10000"),
+        ({"learning_starts": 1000}, ["--hyperparams", "learning_starts:11000"], 11000, "0 / 9000 / 10000 / 10000"),
+        ({}, [], 100, "9900 / 10000 / 10000 / 10000"),  # SAC's own default
+    ],
+)
+def test_an_off_policy_run_updates_after_its_learning_starts(
+    tmp_path: Path, entry: dict[str, int], overrides: list[str], starts: int, per_phase: str
+) -> None:
+    from sb3_damsgrad.experiments.nonstationary_rl import run_phases
+
+    conf = tmp_path / "sac.yml"
+    conf.write_text(yaml.safe_dump({ENV: {"n_envs": 1, "train_freq": 8, "gradient_steps": 8, **entry}}))
+    args = ["python", "-m", "rl_zoo3.train", "-conf", str(conf), "-n", "40000", "--env-kwargs", "phase_steps:10000",
+            *overrides]  # fmt: skip
+    info = {"algo": "sac", "env": ENV, "variant": "torch-adam", "seed": 0, "args": args}
+    phases = run_phases(info)
+    assert phases["learning_starts"] == starts and phases["updates_per_rollout"] is None
+    schedules = pd.DataFrame([{**{k: info[k] for k in ("algo", "env", "variant", "seed")},
+                               **{k: json.dumps(v) if isinstance(v, list) else v for k, v in phases.items()}}])  # fmt: skip
+    runs = pd.DataFrame([{**info, "beta3": None, "optimizer_updates": 40000 - starts}])
+    assert updates_table(runs, schedules).iloc[0]["updates_per_phase"] == per_phase
