@@ -527,7 +527,7 @@ def check_targets(results: Throughput) -> list[str]:
     :return: one line per target
     """
     targets = [
-        (TD_CALLBACK, BASELINE, "issue target"),
+        (TD_CALLBACK, BASELINE, "the target"),
         (TD_CALLBACK, TD, "callback overhead < 2%"),
         (TD_VMAX_CALLBACK, TD, "VmaxReplacementCallback alone < 2%"),
     ]
