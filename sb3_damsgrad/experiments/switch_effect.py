@@ -14,7 +14,8 @@ factor 1), so with the same seeds phase 0 gives exactly 0 (rl_zoo3 seeds the run
 
 It writes ``switch_effect.md``, ``switch_effect_train.csv`` (training episodes) and
 ``switch_effect_eval.csv`` (evaluations) into the first folder, from the ``phase_scores.csv`` that
-:func:`~sb3_damsgrad.experiments.nonstationary_rl.phase_report` writes into each.
+:func:`~sb3_damsgrad.experiments.nonstationary_rl.phase_report` writes into each; a fixed twin whose
+``phase_schedules.csv`` switches at other steps is refused.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import pandas as pd
 from sb3_damsgrad.experiments.common.tables import markdown_table
 from sb3_damsgrad.experiments.nonstationary_rl import REFERENCE, paired_difference
 
-__all__ = ["main", "switch_effect_table"]
+__all__ = ["check_same_phases", "main", "switch_effect_table"]
 
 COLUMNS = ["algo", "phase", "variant", "task_gain", "fixed_gain", "switch_effect", "ci_low", "ci_high", "higher_on_seeds"]
 
@@ -75,6 +76,24 @@ def switch_effect_table(
     return pd.DataFrame(rows, columns=COLUMNS)
 
 
+def check_same_phases(task: pd.DataFrame, fixed: pd.DataFrame) -> None:
+    """Refuse a fixed twin whose runs of an algo switch at other steps than the task's, or run for another
+    number of steps: their phases would not pair.
+
+    :param task: ``phase_schedules.csv`` of the grid on the non-stationary task
+    :param fixed: ``phase_schedules.csv`` of the grid on its fixed twin
+    :raises ValueError: naming the algo and both schedules
+    """
+    for algo, runs in task.groupby("algo", sort=False):
+        twins = fixed[fixed["algo"] == algo]
+        mine, theirs = ({f"{s} of {n}" for s, n in zip(frame["switches"], frame["steps"])} for frame in (runs, twins))
+        if len(twins) and mine != theirs:
+            raise ValueError(
+                f"{algo}: the task's runs switch after steps {' / '.join(sorted(mine))}, the fixed twin's after "
+                f"{' / '.join(sorted(theirs))}: the fixed twin must run the task's phases"
+            )
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m sb3_damsgrad.experiments.switch_effect TASK FIXED``.
 
@@ -86,8 +105,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bootstrap-reps", type=int, default=2000, help="bootstrap replications of the CIs")
     args = parser.parse_args(argv)
     for folder in (args.task_dir, args.fixed_dir):
-        if not (folder / "phase_scores.csv").is_file():
-            raise ValueError(f"{folder}: no phase_scores.csv (python -m sb3_damsgrad.experiments.nonstationary_rl writes it)")
+        for name in ("phase_scores.csv", "phase_schedules.csv"):
+            if not (folder / name).is_file():
+                raise ValueError(f"{folder}: no {name} (python -m sb3_damsgrad.experiments.nonstationary_rl writes it)")
+    check_same_phases(*(pd.read_csv(folder / "phase_schedules.csv") for folder in (args.task_dir, args.fixed_dir)))
     task, fixed = (pd.read_csv(folder / "phase_scores.csv") for folder in (args.task_dir, args.fixed_dir))
     parts = ["# Switch effect\n\n"
              f"Each variant's gain over torch-adam on this task minus its gain on `{args.fixed_dir.name}` (the fixed twin), "

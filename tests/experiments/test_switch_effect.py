@@ -51,11 +51,31 @@ def test_grids_with_nothing_in_common_are_refused() -> None:
         switch_effect_table(TASK, scores({"torch-adam": [[0.0, 0.0]] * 3, "d-amsgrad": [[0.0, 0.0]] * 3}).query("seed == 2"))
 
 
-def test_the_command_writes_the_tables_into_the_task_folder(tmp_path: Path) -> None:
+def schedules(switches: str, steps: int = 40_000) -> pd.DataFrame:
+    """phase_schedules rows of one run per seed of each variant, every run with the same switches."""
+    return pd.DataFrame([{"algo": "sac", "env": "E", "variant": v, "seed": s, "switches": switches, "steps": steps}
+                         for v in ("torch-adam", "d-amsgrad") for s in (0, 1)])  # fmt: skip
+
+
+def write_grids(tmp_path: Path, fixed_switches: str = "[20000]", fixed_steps: int = 40_000) -> tuple[Path, Path]:
     task, fixed = tmp_path / "task", tmp_path / "fixed"
-    for folder, frame in ((task, TASK), (fixed, FIXED)):
+    for folder, frame, plan in ((task, TASK, schedules("[20000]")), (fixed, FIXED, schedules(fixed_switches, fixed_steps))):
         folder.mkdir()
         frame.to_csv(folder / "phase_scores.csv", index=False)
+        plan.to_csv(folder / "phase_schedules.csv", index=False)
+    return task, fixed
+
+
+@pytest.mark.parametrize(("switches", "steps"), [("[10000]", 40_000), ("[20000]", 80_000)])
+def test_a_fixed_twin_on_other_phases_is_refused(tmp_path: Path, switches: str, steps: int) -> None:
+    task, fixed = write_grids(tmp_path, switches, steps)
+    with pytest.raises(ValueError, match=r"sac: the task's runs switch after steps .* must run the task's phases"):
+        main([str(task), str(fixed)])
+    assert not (task / "switch_effect.md").exists()
+
+
+def test_the_command_writes_the_tables_into_the_task_folder(tmp_path: Path) -> None:
+    task, fixed = write_grids(tmp_path)
     assert main([str(task), str(fixed), "--bootstrap-reps", "100"]) == 0
     assert pd.read_csv(task / "switch_effect_train.csv")["switch_effect"].tolist() == pytest.approx([0, 32, 16])
     assert "## Evaluations" in (task / "switch_effect.md").read_text()
