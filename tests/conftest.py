@@ -49,6 +49,8 @@ def chunking(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) ->
         from sb3_damsgrad import DAmsGrad
 
         monkeypatch.setitem(DAmsGrad.__init__.__kwdefaults__, "compiled", True)
+        # rows of 2 elements: a tensor of 5 takes two rows through the compiled loop and its last element through torch's ops
+        monkeypatch.setattr(t_momentum, "_ROW", 2)
     return request.param
 
 

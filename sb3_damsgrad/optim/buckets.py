@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+import operator
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -33,19 +35,24 @@ class Bucket:
     counters: list[Tensor] = field(default_factory=list)
     counted_steps: int = 0
 
+    def __post_init__(self) -> None:
+        self._state_ids = [id(own) for own in self.states]
+        tensors = zip(self.exp_avgs, self.exp_avg_sqs, self.max_exp_avg_sqs, self.state_steps, self.t_weights)
+        self._tensor_ids = [id(tensor) for row in tensors for tensor in row]
+
     def holds(self, state: dict[Tensor, dict[str, Any]]) -> bool:
         """Whether the bucket still holds the optimizer's state tensors (a user may clear or replace them)."""
-        for p, own, *tensors in zip(
-            self.params, self.states, self.exp_avgs, self.exp_avg_sqs, self.max_exp_avg_sqs, self.state_steps, self.t_weights
-        ):
-            if id(state.get(p)) != id(own):  # (not `is`: mypy would narrow the state to Optional)
-                return False
-            if any(own.get(key) is not tensor for key, tensor in zip(STATE_KEYS, tensors)):
-                return False
-        return True
+        # by identity, as lists of ids: a check at every step, a few µs for SB3's 13 tensors
+        if list(map(id, map(state.get, self.params))) != self._state_ids:
+            return False
+        try:
+            return list(map(id, itertools.chain.from_iterable(map(_STATE_TENSORS, self.states)))) == self._tensor_ids
+        except KeyError:
+            return False
 
 
 STATE_KEYS = ("exp_avg", "exp_avg_sq", "max_exp_avg_sq", "step", "t_weight")
+_STATE_TENSORS = operator.itemgetter(*STATE_KEYS)
 
 
 def build_bucket(

@@ -12,6 +12,7 @@ the fused path's step counts on the host) is an optional :class:`Workspace` buil
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -143,14 +144,23 @@ def check_fused(p: Tensor, k_dof: float) -> None:
         )
 
 
-def _scalar(value: float, device: torch.device) -> float | Tensor:
-    """A scalar operand for ``torch._foreach_*`` ops.
+@functools.lru_cache(maxsize=64)
+def _cpu_scalar(value: float, dtype: torch.dtype) -> Tensor:
+    """A 0-dim CPU tensor holding ``value``, made once per value and dtype (making one costs a few µs)."""
+    return torch.tensor(value, dtype=dtype)
 
-    CPU foreach ops loop over the tensors and wrap a Python number once per tensor; a 0-dim float64
-    tensor is wrapped once. In float32 and float64 both give the same result; a half-precision
-    tensor's foreach op rounds a Python number to its own dtype first, a tensor scalar it does not.
+
+def _scalar(value: float, like: Tensor) -> float | Tensor:
+    """A scalar operand for ``torch._foreach_*`` ops over tensors like ``like``.
+
+    On the CPU, a 0-dim tensor of the tensors' own dtype: there a foreach op takes about a third of
+    the time it takes with a Python number or a float64 tensor over a float32 list (SB3's 13 small
+    tensors), with the same result. Half-precision tensors take a float64 tensor: their op rounds a
+    Python number to their own dtype first, a float64 tensor scalar it does not.
     """
-    return torch.tensor(value, dtype=torch.float64) if device.type == "cpu" else value
+    if like.device.type != "cpu":
+        return value
+    return _cpu_scalar(value, torch.float64 if like.dtype in HALF_DTYPES else like.dtype)
 
 
 def _like(param: Tensor, tensor: Tensor) -> Tensor:
@@ -175,7 +185,7 @@ def _count_replacements(
 def _increment_steps(steps: list[Tensor]) -> None:
     if steps[0].is_cpu:
         # a CPU tensor scalar takes the fast overload instead of wrapping 1 once per tensor
-        torch._foreach_add_(steps, torch.tensor(1.0), alpha=1.0)
+        torch._foreach_add_(steps, _cpu_scalar(1.0, steps[0].dtype), alpha=1.0)
     else:
         torch._foreach_add_(steps, 1)
 
@@ -299,7 +309,7 @@ def _multi_tensor_damsgrad(
         # v_max decays by the number v decays by above (torch's Adam gives beta2 as a Python number),
         # which half precision rounds: so beta3 = beta2 keeps v_max = v, Adam, in every dtype
         half = params[0].dtype in HALF_DTYPES
-        torch._foreach_mul_(max_exp_avg_sqs, beta3 if half else _scalar(beta3, params[0].device))
+        torch._foreach_mul_(max_exp_avg_sqs, beta3 if half else _scalar(beta3, params[0]))
     torch._foreach_maximum_(max_exp_avg_sqs, exp_avg_sqs)
     if replacement_counters is not None:
         _count_replacements(replacement_counters, exp_avg_sqs, max_exp_avg_sqs)
@@ -344,7 +354,7 @@ def _fused_damsgrad(
         )  # fmt: skip
     # torch's fused AMSGrad kernel computes max(v_max, v): scaling v_max by beta3 first makes it d-AmsGrad.
     if beta3 != 1.0:
-        decay = _scalar(beta3, device)
+        decay = _scalar(beta3, params[0])
         if skip is not None:
             decay = torch.where(skip, 1.0, torch.tensor(beta3, dtype=torch.float64, device=device))
         torch._foreach_mul_(max_exp_avg_sqs, decay)

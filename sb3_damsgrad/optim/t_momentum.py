@@ -301,25 +301,49 @@ def _chunked_sum(
     return parts[0] if len(parts) == 1 else torch.stack(parts).sum()
 
 
+#: the compiled reduction sums a tensor's terms in rows of this many, then the rows' sums
+_ROW = 1 << 10
+
+
 def _tensor_squared_distance(g: Tensor, m: Tensor, v: Tensor, eps: float, acc_dtype: torch.dtype) -> Tensor:
-    """``sum((g - m)^2 / (v + eps))`` of one tensor, computed in ``acc_dtype`` and summed in float64."""
+    """``sum((g - m)^2 / (v + eps))`` over tensors of the same shape, computed in ``acc_dtype`` and summed
+    in float64 along their last dimension, then the partial sums: a float64 scalar."""
     diff = g.to(acc_dtype) - m.to(acc_dtype)
-    terms = torch.nan_to_num(diff.square() / (v.to(acc_dtype) + eps), nan=0.0, posinf=math.inf)
-    # a float64 sum: inductor's float32 sum of millions of elements is off by about 1e-6 relative
-    return terms.sum(dtype=torch.float64).to(acc_dtype)
+    terms = diff.square() / (v.to(acc_dtype) + eps)
+    # NaN terms as 0 (the terms are >= 0 or NaN): inductor vectorizes this comparison, not isnan or nan_to_num
+    terms = torch.where(terms == terms, terms, 0.0)
+    return terms.sum(-1, dtype=torch.float64).sum()
 
 
 _COMPILED_DISTANCE: list[Callable[..., Tensor]] = []  # built on first use: torch.compile imports dynamo (seconds)
 
 
 def _compiled_distance() -> Callable[..., Tensor]:
-    """:func:`_tensor_squared_distance` as one loop that inductor generates (one read of ``g``, ``m``
-    and ``v``, where torch's ops take four passes per chunk); one graph per dtype (and per
-    ``torch.set_num_threads`` setting, which dynamo guards on) serves every size (dynamic shapes).
-    Not ``fullgraph``: past dynamo's recompile limit it runs eagerly, not fails mid-step. Not
+    """The distance of one flat tensor (``g``, ``m``, ``v``, ``eps``, the accumulation dtype), in that dtype:
+    its rows of :data:`_ROW` elements through :func:`_tensor_squared_distance` as one loop that inductor
+    generates (one read of ``g``, ``m`` and ``v``, where torch's ops take four passes per chunk), the last
+    ``numel % _ROW`` elements through torch's ops.
+
+    Summed in float64, since inductor's float32 sum of millions of elements is off by about 1e-6 relative;
+    by rows, since inductor vectorizes those sums across the rows (on a 2-core AVX2 CPU about twice as fast
+    as its sum of the whole tensor, and with the NaN terms set to 0 by a comparison, about 6x as fast as
+    that sum through ``nan_to_num``). One graph per dtype (and
+    per ``torch.set_num_threads`` setting, which dynamo guards on) serves every number of rows (dynamic
+    shapes). Not ``fullgraph``: past dynamo's recompile limit it runs eagerly, not fails mid-step. Not
     ``functools.cache``: dynamo, tracing a compiled ``optimizer.step``, warns of its wrapper."""
     if not _COMPILED_DISTANCE:
-        _COMPILED_DISTANCE.append(torch.compile(_tensor_squared_distance, dynamic=True))
+        rows = torch.compile(_tensor_squared_distance, dynamic=True)
+
+        def distance(g: Tensor, m: Tensor, v: Tensor, eps: float, acc_dtype: torch.dtype) -> Tensor:
+            full = g.numel() // _ROW * _ROW
+            head = [t[:full].view(-1, _ROW) for t in (g, m, v)]
+            total = rows(head[0], head[1], head[2], eps, acc_dtype) if full else None
+            if full < g.numel() or total is None:
+                tail = _tensor_squared_distance(g[full:], m[full:], v[full:], eps, acc_dtype)
+                total = tail if total is None else total + tail
+            return total.to(acc_dtype)
+
+        _COMPILED_DISTANCE.append(distance)
     return _COMPILED_DISTANCE[0]
 
 
@@ -331,8 +355,8 @@ def compiles_for(params: list[Tensor]) -> set[torch.dtype]:
 def check_compiles(dtype: torch.dtype, eps: float) -> None:
     """Compile :func:`_compiled_distance` for CPU tensors of ``dtype``, or raise a ``RuntimeError``
     saying why it cannot be (inductor needs a C++ compiler), before the step changes anything."""
-    # three tensors (dynamo guards on aliasing), of size 2 (it specializes sizes 0 and 1)
-    probes = [torch.zeros(2, dtype=dtype) for _ in range(3)]
+    # three tensors (dynamo guards on aliasing), of 2 rows (it specializes sizes 0 and 1)
+    probes = [torch.zeros(2 * _ROW, dtype=dtype) for _ in range(3)]
     try:
         _compiled_distance()(*probes, eps, accumulation_dtype(dtype))
     except Exception as error:  # inductor's failures (no compiler, a broken toolchain) share no type

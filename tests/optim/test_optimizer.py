@@ -15,6 +15,7 @@ from conftest import PATHS, TORCH_PATHS
 from reference import ReferenceDAmsGrad
 
 from sb3_damsgrad import PRESETS, AmsGrad, DAmsGrad, PlainAdam, TAdam, TAmsGrad, TdAmsGrad, preset
+from sb3_damsgrad.optim import t_momentum
 from sb3_damsgrad.optim.functional import IMPLEMENTATIONS
 
 SHAPES = [(5, 3), (7,), (2, 3, 4), (1,)]
@@ -1263,7 +1264,9 @@ def test_the_compiled_reduction_of_large_cpu_tensors_follows_the_reference(path:
         set_grads(params, grads)
         optimizer.step()
         reference.step(grads)
-    assert compiled_calls == [2] + [75_000, 70_000] * 12  # first the check that it compiles, once for the dtype
+    assert (
+        compiled_calls == [2 * t_momentum._ROW] + [75_000, 70_000] * 12
+    )  # first the check that it compiles, once for the dtype
     for p, expected, m in zip(params, reference.params, reference.m):
         np.testing.assert_allclose(p.numpy(), expected, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(optimizer.state[p]["exp_avg"].numpy(), m, rtol=1e-9, atol=1e-14)
