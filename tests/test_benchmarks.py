@@ -79,7 +79,8 @@ def test_sbx_throughput_reports_every_contender_and_the_target(tmp_path: Path) -
 
 def test_td_breakdown_prints_every_part(tmp_path: Path) -> None:
     printed = run_script("td_breakdown.py", "--rounds", "1", "--steps", "1", cwd=tmp_path)
-    for part in ("torch AMSGrad fused", "DAmsGrad default", "td-AmsGrad default", "td-AmsGrad reduction", "read g, m, v once"):
+    parts = ("torch AMSGrad fused", "DAmsGrad default", "td-AmsGrad default", "td-AmsGrad reduction", "read g, m, v once")
+    for part in (*parts, "fused kernel with grad_scale", "CPU: "):
         assert part in printed
 
 
