@@ -60,8 +60,9 @@ def _flag_values(args: list[str], flag: str) -> list[str]:
     return values
 
 
-def _env_kwargs(entries: Sequence[str]) -> dict[str, Any]:
-    """rl_zoo3's ``--env-kwargs`` entries (``name:value``) as its StoreDict reads them."""
+def _store_dict(entries: Sequence[str]) -> dict[str, Any]:
+    """Entries of an rl_zoo3 option read by its StoreDict (``--env-kwargs``, ``--hyperparams``: ``name:value``)
+    as that action reads them."""
     kwargs = {}
     for entry in entries:
         name, _, value = entry.partition(":")
@@ -80,7 +81,7 @@ def check_schedule(env: str, entry: dict[str, Any], env_kwargs: Sequence[str], s
     :raises ValueError: naming the option
     """
     try:
-        schedule = task_schedule(env, _env_kwargs(env_kwargs))
+        schedule = task_schedule(env, _store_dict(env_kwargs))
         if schedule is not None:
             schedule.check_fits(steps, int(entry.get("n_envs", 1)))
     except ValueError as error:
@@ -96,7 +97,7 @@ def run_phases(info: dict[str, Any]) -> dict[str, Any]:
         ``learning_starts`` (off-policy agents: the steps before their first update; ``None`` otherwise)
     """
     args = [str(token) for token in info["args"]]
-    schedule = task_schedule(info["env"], _env_kwargs(_flag_values(args, "--env-kwargs")))
+    schedule = task_schedule(info["env"], _store_dict(_flag_values(args, "--env-kwargs")))
     if schedule is None:
         raise ValueError(f"{info['env']} is no task of sb3_damsgrad.envs: it has no phases")
     entry = yaml.safe_load(Path(args[args.index("-conf") + 1]).read_text())[info["env"]]
@@ -119,7 +120,7 @@ def run_phases(info: dict[str, Any]) -> dict[str, Any]:
 def _learning_starts(algo: str, entry: dict[str, Any], overrides: Sequence[str]) -> int | None:
     """The environment steps an off-policy run takes before its first update: its ``--hyperparams``
     override, else its YAML entry's, else the algorithm's default (``None`` for one that has none)."""
-    given = _env_kwargs(overrides).get("learning_starts", entry.get("learning_starts"))
+    given = _store_dict(overrides).get("learning_starts", entry.get("learning_starts"))
     if given is not None:
         return int(given)
     from rl_zoo3.utils import ALGOS
