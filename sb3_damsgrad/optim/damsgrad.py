@@ -341,7 +341,8 @@ class DAmsGrad(Optimizer):
         # k_dof too: the buckets are built (and the fused path checked) for a finite or an infinite one,
         # and whether k_dof * numel fits the dtype is checked where they are built; the strides: a parameter
         # laid out anew (channels_last) needs its moments laid out as it is, for the fused kernel
-        return (group["foreach"], group["fused"], group["compiled"], group["k_dof"], *((id(p), p.stride()) for p in params))
+        flags = (group["foreach"], group["fused"], group["compiled"], group["k_dof"])
+        return (*flags, tuple(map(id, params)), tuple(map(Tensor.stride, params)))  # (maps: a few µs less a step)
 
     def _cached_buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[Bucket] | None:
         """The group's buckets of the previous step, if they still serve these parameters and state."""

@@ -339,7 +339,7 @@ def _fused_damsgrad(
     host_steps = cast(list[float], workspace.host_steps)
     device = params[0].device
     # the kernel pairs elements in memory order: a gradient laid out otherwise than its parameter is copied
-    if not all(g.stride() == p.stride() for g, p in zip(grads, params)):
+    if list(map(Tensor.stride, grads)) != list(map(Tensor.stride, params)):
         grads = [_like(p, g) for p, g in zip(params, grads)]
     # with found_inf, what runs outside the kernel is masked by it on the device (the kernel skips itself)
     skip = None if found_inf is None else found_inf.bool()
@@ -388,11 +388,13 @@ def _t_kernels(
     everything = list(range(len(params)))
     eps, weight_decay = kernel["eps"], kernel["weight_decay"]
     alone: list[int] = []
+    host_weights: list[float] | None = None
     if params[0].device.type == "cpu":
         # Reading beta_w costs no device sync on the CPU. In float64: the kernel takes 1 - beta1 from
         # it, and beta_w near 1 in float32 would round away the digits of 1 - beta_w that weigh an
         # outlier's gradient.
-        factors = (1.0 - one_minus_beta_w.double()).tolist()
+        host_weights = one_minus_beta_w.double().tolist()
+        factors = [1.0 - weight for weight in host_weights]
         for i, n in enumerate(numels):
             if factors[i] == 1.0:
                 # w = 0 (an infinite distance), or 1 - beta_w below float64's resolution: m stays, where the
@@ -414,8 +416,13 @@ def _t_kernels(
         # extrapolates, so an outlier's g costs m only about 2^-48 |g| to cancellation (with
         # b = beta1 = 0.9 its c would be near 1 - 1 / 0.9, and m' as large as 0.1 |g|). c is taken
         # from 1 - beta_w, not as 1 - beta_w / b, which cancels for beta_w near 1.
-        rest_weights = one_minus_beta_w[rest] if alone else one_minus_beta_w
-        pre_weights = ((rest_weights - (1.0 - _KERNEL_BETA1)) / _KERNEL_BETA1).to(params[0].dtype).unbind()
+        pre_weights: list[float] | tuple[Tensor, ...]
+        if host_weights is not None and params[0].dtype not in HALF_DTYPES:
+            # on the host, in float64 (a list of numbers: four tensor ops fewer, each a few µs on SB3's sizes)
+            pre_weights = [(host_weights[i] - (1.0 - _KERNEL_BETA1)) / _KERNEL_BETA1 for i in rest]
+        else:
+            rest_weights = one_minus_beta_w[rest] if alone else one_minus_beta_w
+            pre_weights = ((rest_weights - (1.0 - _KERNEL_BETA1)) / _KERNEL_BETA1).to(params[0].dtype).unbind()
         torch._foreach_lerp_([exp_avgs[i] for i in rest], [decayed_grads[i] for i in rest], pre_weights)
         # the lr's correction depends on the step count
         by_step: dict[float, list[int]] = {}

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from typing import NamedTuple
 
 import torch
@@ -410,7 +410,10 @@ def t_momentum_weights(
     :return: ``1 - beta_w`` of all tensors, as one vector in the accumulation dtype;
         ``beta_w = W_old / (W_old + w)``
     """
-    with denormals_as_zero(exp_avgs[0].device):
+    # only for tensors above a batch: toggling the CPU's denormal mode costs about 30 µs a step (a sixth of
+    # SB3's 64x64 step), more than denormal arithmetic can cost on the few thousand elements of the others
+    flush = denormals_as_zero(exp_avgs[0].device) if cache.chunked else nullcontext()
+    with flush:
         sq_dists = squared_distances(grads, exp_avgs, exp_avg_sqs, eps, cache, compiled)
     counts = cache.counts
     weights = counts * (k_dof + 1.0) / (sq_dists + counts * k_dof)
