@@ -336,9 +336,11 @@ def _compiled_distance() -> Callable[..., Tensor]:
 
         def distance(g: Tensor, m: Tensor, v: Tensor, eps: float, acc_dtype: torch.dtype) -> Tensor:
             full = g.numel() // _ROW * _ROW
-            head = [t[:full].view(-1, _ROW) for t in (g, m, v)]
-            total = rows(head[0], head[1], head[2], eps, acc_dtype) if full else None
-            if full < g.numel() or total is None:
+            total: Tensor | None = None
+            if full:
+                head = [t[:full].view(-1, _ROW) for t in (g, m, v)]
+                total = rows(head[0], head[1], head[2], eps, acc_dtype)
+            if total is None or full < g.numel():
                 tail = _tensor_squared_distance(g[full:], m[full:], v[full:], eps, acc_dtype)
                 total = tail if total is None else total + tail
             return total.to(acc_dtype)

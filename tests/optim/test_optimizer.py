@@ -1264,9 +1264,8 @@ def test_the_compiled_reduction_of_large_cpu_tensors_follows_the_reference(path:
         set_grads(params, grads)
         optimizer.step()
         reference.step(grads)
-    assert (
-        compiled_calls == [2 * t_momentum._ROW] + [75_000, 70_000] * 12
-    )  # first the check that it compiles, once for the dtype
+    # first the check that it compiles, once for the dtype
+    assert compiled_calls == [2 * t_momentum._ROW] + [75_000, 70_000] * 12
     for p, expected, m in zip(params, reference.params, reference.m):
         np.testing.assert_allclose(p.numpy(), expected, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(optimizer.state[p]["exp_avg"].numpy(), m, rtol=1e-9, atol=1e-14)
