@@ -34,23 +34,26 @@ def _seed() -> None:
     torch.manual_seed(0)
 
 
-@pytest.fixture(params=["whole", "chunked", "compiled"])
+@pytest.fixture(params=["whole", "chunked", "compiled", "generated"])
 def chunking(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """``chunked``: tensors above 2 elements take the scratch-buffer reduction of the t-momentum,
     those above 4 also its chunks and the fused path's per-tensor kernel calls (the code of large
     CPU tensors). ``compiled``: the same, with DAmsGrad's ``compiled`` on by default, so that the
-    tensors above 4 elements take the reduction inductor compiles instead of the chunks."""
-    if request.param != "whole":
-        from sb3_damsgrad.optim import t_momentum
+    tensors above 4 elements take the reduction inductor compiles instead of the chunks, and those
+    of up to 2 elements td-AmsGrad's generated step. ``generated``: ``compiled`` on with the
+    package's own sizes, where every tensor of these tests takes the generated step."""
+    from sb3_damsgrad import DAmsGrad
+    from sb3_damsgrad.optim import compiled_step, t_momentum
 
+    if request.param in ("chunked", "compiled"):
         monkeypatch.setattr(t_momentum, "_CHUNK", 4)
         monkeypatch.setattr(t_momentum, "_BATCHED", 2)
-    if request.param == "compiled":
-        from sb3_damsgrad import DAmsGrad
-
+    if request.param in ("compiled", "generated"):
         monkeypatch.setitem(DAmsGrad.__init__.__kwdefaults__, "compiled", True)
+    if request.param == "compiled":
         # rows of 2 elements: a tensor of 5 takes two rows through the compiled loop and its last element through torch's ops
         monkeypatch.setattr(t_momentum, "_ROW", 2)
+        monkeypatch.setattr(compiled_step, "MAX_NUMEL", 2)
     return request.param
 
 

@@ -94,13 +94,17 @@ class DAmsGrad(Optimizer):
         CUDA with ``k_dof = inf`` only), ``False`` rules it out; ``None`` with ``foreach=None`` picks it
         wherever the kernel takes the parameters on CPU and CUDA (real floating point tensors without
         gaps in memory), else foreach
-    :param compiled: with a finite ``k_dof``, on the foreach and fused paths, reduce each CPU tensor of
-        more than 65,536 elements (t-Adam's ``sum((g - m)^2 / (v + eps))``) in one loop that
-        ``torch.compile`` generates instead of four torch ops per chunk: the fastest td-AmsGrad on
-        large CPU models, summed in float64. The first step compiles it (seconds; inductor caches it
-        on disk) and needs what inductor needs, a C++ compiler: where it fails, that step raises a
-        ``RuntimeError`` before changing anything. Off by default, as torch's optimizers never compile
-        unasked
+    :param compiled: with a finite ``k_dof``, on the foreach and fused paths, let ``torch.compile``
+        generate td-AmsGrad's step on the CPU: the tensors of up to 65,536 elements (float32 and
+        float64) take one generated kernel for the whole step (the t-momentum's reduction, its
+        weights, ``m``, ``v``, ``v_max`` and the parameter), where the eager step is some thirty
+        torch ops: the fastest td-AmsGrad at SB3's sizes. Larger tensors keep their path, with their
+        reduction ``sum((g - m)^2 / (v + eps))`` in one generated loop instead of four torch ops per
+        chunk; both sum in float64. The first step compiles (seconds to tens of seconds per param
+        group and dtype; inductor caches it on disk) and needs what inductor needs, a C++ compiler:
+        where it fails, that step raises a ``RuntimeError`` before changing anything. Half precision,
+        and steps with ``nonfinite="skip"`` on an accelerator, keep the eager path. Off by default,
+        as torch's optimizers never compile unasked
     :param track_replacements: count how often ``v_max`` is replaced by ``v_t``, for
         :meth:`replacement_rate`; also settable later as the attribute of that name (the SB3
         callback :class:`~sb3_damsgrad.VmaxReplacementCallback` turns it on). Off by default because

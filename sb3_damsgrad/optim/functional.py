@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 from torch.optim.optimizer import _default_to_fused_or_foreach, _get_fused_kernels_supported_devices, _get_value
 
-from sb3_damsgrad.optim import t_momentum
+from sb3_damsgrad.optim import compiled_step, t_momentum
 from sb3_damsgrad.optim.t_momentum import HALF_DTYPES, DistanceCache, accumulation_dtype, distance_cache
 
 __all__ = ["IMPLEMENTATIONS", "Workspace", "check_fused", "damsgrad", "damsgrad_workspace", "select_path"]
@@ -48,11 +48,48 @@ class Workspace:
         that every ``W`` is updated in one op; ``None``: they are stacked and copied back at each step
     :param host_steps: the fused path's ``state_steps`` values on the host (the kernel's bias
         correction needs them, and reading a GPU's would sync); each fused step advances them
+        (``None``: read at the next fused step)
+    :param generated: with ``compiled=True``, how the tensors split between the generated step and
+        their own path (``None``: split at the next such step)
     """
 
     distances: DistanceCache | None = None
     t_weight_stack: Tensor | None = None
     host_steps: list[float] | None = None
+    generated: GeneratedSplit | None = None
+
+
+@dataclass
+class GeneratedSplit:
+    """A workspace's tensors split between td-AmsGrad's generated step (:mod:`~sb3_damsgrad.optim.compiled_step`)
+    and their own path, with what each part reuses.
+
+    :param small: the positions of the tensors the generated step takes
+    :param large: the positions of the others
+    :param host_steps: the small tensors' step counts on the host (the generated step advances them)
+    :param zero_dim: whether any small tensor is 0-dim
+    :param large_workspace: the large tensors' workspace (``None``: built at their first step)
+    :param hyperparameters: what ``update`` was built for, the gradients' strides included (``None``: not built yet)
+    :param update: the compiled step of the small tensors
+    """
+
+    small: list[int]
+    large: list[int]
+    host_steps: list[float]
+    zero_dim: bool = False
+    large_workspace: Workspace | None = None
+    hyperparameters: tuple[object, ...] | None = None
+    update: compiled_step.GeneratedStep | None = None
+
+    def __post_init__(self) -> None:
+        #: the generated step's scalars, one row per small tensor, filled on the host at each step
+        self.scalars = torch.zeros((len(self.small), 2), dtype=torch.float64)
+
+    def part(self, tensors: list[Tensor], large: bool = False) -> list[Tensor]:
+        """The small (or the large) tensors of ``tensors``, a list over the workspace's tensors."""
+        if not self.large and not large:
+            return tensors
+        return [tensors[i] for i in (self.large if large else self.small)]
 
 
 def damsgrad_workspace(
@@ -225,6 +262,80 @@ def _t_momentum(
     return one_minus_beta_w
 
 
+def _takes_generated(
+    params: list[Tensor], k_dof: float, compiled: bool, found_inf: Tensor | None, workspace: Workspace | None
+) -> bool:
+    """Whether a foreach or fused step of these tensors (one device and dtype) goes through td-AmsGrad's generated step."""
+    if not compiled or math.isinf(k_dof) or found_inf is not None or not compiled_step.serves(params):
+        return False
+    if workspace is not None and workspace.generated is not None:
+        return True
+    return any(p.numel() <= compiled_step.MAX_NUMEL for p in params)
+
+
+def _generated_step(
+    run: _StepFunction, params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
+    max_exp_avg_sqs: list[Tensor], state_steps: list[Tensor], t_weights: list[Tensor],
+    *, lr: float, beta1: float, beta2: float, beta3: float, eps: float, weight_decay: float, k_dof: float,
+    workspace: Workspace, replacement_counters: list[Tensor] | None, fused: bool,
+) -> None:  # fmt: skip
+    """A step of td-AmsGrad with ``compiled=True``: the small tensors in one generated step, the others
+    on their own path, ``run``. The generated step is built first and the large tensors step before
+    it runs, so that a build or a compile that fails raises before anything changes."""
+    split = workspace.generated
+    if split is None:
+        small = [i for i, p in enumerate(params) if p.numel() <= compiled_step.MAX_NUMEL]
+        large = [i for i, p in enumerate(params) if p.numel() > compiled_step.MAX_NUMEL]
+        split = GeneratedSplit(
+            small, large, host_steps=[float(_get_value(state_steps[i])) for i in small],
+            zero_dim=any(params[i].dim() == 0 for i in small),
+        )  # fmt: skip
+        workspace.generated, workspace.host_steps = split, None  # the split keeps the step counts on the host now
+    part = split.part
+    lists = [part(tensors) for tensors in (params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs)]
+    if split.zero_dim:
+        # as 1-element views: torch.compile drops in-place writes to 0-dim float64 CPU inputs (torch 2.13)
+        lists = [[t.view(1) if t.dim() == 0 else t for t in tensors] for tensors in lists]
+    counters = [] if replacement_counters is None else part(replacement_counters)
+    stack, copy_back = _t_weights_of(t_weights, workspace)
+    hyperparameters = (beta1, beta2, beta3, eps, k_dof, weight_decay, bool(counters), list(map(Tensor.stride, lists[1])))
+    if split.hyperparameters != hyperparameters:
+        constants = compiled_step.Constants(
+            beta1=beta1, beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay,
+            counts=tuple(float(max(p.numel(), 1)) for p in lists[0]),
+            positions=None if not split.large else tuple(split.small), track=bool(counters),
+        )  # fmt: skip
+        try:
+            split.update = compiled_step.generated_update(constants, [*lists, [stack], [split.scalars], counters])
+        except Exception as error:  # inductor's failures (no compiler, a broken toolchain) share no type
+            raise compiled_step.compile_error(error) from error
+        split.hyperparameters = hyperparameters
+    if split.large:
+        others = [split.part(tensors, large=True) for tensors in (params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs)]
+        large_steps = split.part(state_steps, large=True)
+        if split.large_workspace is None:
+            split.large_workspace = damsgrad_workspace(others[0], others[2], others[3], large_steps, k_dof=k_dof, fused=fused)
+        run(
+            *others, large_steps, split.part(t_weights, large=True), lr=lr, beta1=beta1, beta2=beta2, beta3=beta3,
+            eps=eps, weight_decay=weight_decay, k_dof=k_dof, compiled=True, workspace=split.large_workspace,
+            replacement_counters=None if replacement_counters is None else split.part(replacement_counters, large=True),
+        )  # fmt: skip
+        stack, copy_back = _t_weights_of(t_weights, workspace)  # the large tensors' W moved
+    steps = split.host_steps = [step + 1.0 for step in split.host_steps]
+    rows = split.scalars.numpy()
+    if steps.count(steps[0]) == len(steps):
+        rows[:] = (lr / (1 - beta1 ** steps[0]), (1 - beta2 ** steps[0]) ** 0.5)
+    else:
+        rows[:] = [(lr / (1 - beta1**step), (1 - beta2**step) ** 0.5) for step in steps]
+    params_, grads_, exp_avgs_, exp_avg_sqs_, max_exp_avg_sqs_ = lists
+    cast(compiled_step.GeneratedStep, split.update)(
+        params_, grads_, exp_avgs_, exp_avg_sqs_, max_exp_avg_sqs_, stack, split.scalars, counters
+    )
+    if copy_back:
+        torch._foreach_copy_(t_weights, list(stack.unbind()))
+    _increment_steps(part(state_steps))
+
+
 def _single_tensor_damsgrad(
     params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
     max_exp_avg_sqs: list[Tensor], state_steps: list[Tensor], t_weights: list[Tensor],
@@ -282,6 +393,15 @@ def _multi_tensor_damsgrad(
         return
     # a compiled step hands a tensor lr over as it is (this function runs untraced)
     lr = lr.item() if isinstance(lr, Tensor) else lr
+    if _takes_generated(params, k_dof, compiled, found_inf, workspace):
+        _generated_step(
+            _multi_tensor_damsgrad, params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, state_steps, t_weights,
+            lr=lr, beta1=beta1, beta2=beta2, beta3=beta3, eps=eps, weight_decay=weight_decay, k_dof=k_dof,
+            workspace=workspace or Workspace(), replacement_counters=replacement_counters, fused=False,
+        )  # fmt: skip
+        return
+    if workspace is not None:
+        workspace.generated = None  # its host step counts would go stale
     if weight_decay != 0:
         grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
     if math.isinf(k_dof):
@@ -334,9 +454,19 @@ def _fused_damsgrad(
     found_inf: Tensor | None = None,
 ) -> None:  # fmt: skip
     lr = lr.item() if isinstance(lr, Tensor) else lr
+    if _takes_generated(params, k_dof, compiled, found_inf, workspace):
+        _generated_step(
+            _fused_damsgrad, params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, state_steps, t_weights,
+            lr=lr, beta1=beta1, beta2=beta2, beta3=beta3, eps=eps, weight_decay=weight_decay, k_dof=k_dof,
+            workspace=workspace or Workspace(), replacement_counters=replacement_counters, fused=True,
+        )  # fmt: skip
+        return
     if workspace is None:
         workspace = damsgrad_workspace(params, exp_avgs, exp_avg_sqs, state_steps, k_dof=k_dof, fused=True)
-    host_steps = cast(list[float], workspace.host_steps)
+    if workspace.host_steps is None:  # the generated step kept them since the workspace was built
+        workspace.host_steps = torch.stack(state_steps).tolist()
+    workspace.generated = None  # its host step counts would go stale
+    host_steps = workspace.host_steps
     device = params[0].device
     # the kernel pairs elements in memory order: a gradient laid out otherwise than its parameter is copied
     if list(map(Tensor.stride, grads)) != list(map(Tensor.stride, params)):

@@ -4,7 +4,8 @@
 ``beta_w = W / (W + w)`` and ``W <- beta1 * (W + w)``. The reduction reads ``g``, ``m`` and ``v`` once
 more than torch's Adam does, and is where td-AmsGrad's extra time goes: small tensors are reduced
 together, large ones through reused scratch buffers (or, with ``compiled``, one loop inductor
-generates). :func:`distance_cache` builds what those reuse from step to step.
+generates). :func:`distance_cache` builds what those reuse from step to step. With ``compiled``, the
+small CPU tensors take :mod:`~sb3_damsgrad.optim.compiled_step` instead, the reduction included.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from typing import NamedTuple
 
 import torch
 from torch import Tensor
+
+from sb3_damsgrad.optim import compiled_step
 
 __all__ = [
     "DistanceCache",
@@ -366,19 +369,13 @@ def check_compiles(dtype: torch.dtype, eps: float) -> None:
 
 
 def compile_error(error: Exception, at_first_step: bool = True) -> RuntimeError:
-    """The error of a failed compile of the reduction, with the first line of inductor's (the rest is
-    dynamo's advice on logging).
+    """The error of a failed compile of the reduction (see :func:`~sb3_damsgrad.optim.compiled_step.compile_error`).
 
     :param error: what the compiled function raised
     :param at_first_step: whether it raised in the check at the first step (a compile only), or later,
         in a step, where a recompile or the run itself may have failed
     """
-    cause = str(error).strip().splitlines()[0] if str(error).strip() else ""
-    what = "build" if at_first_step else "build or run"
-    return RuntimeError(
-        f"compiled=True: torch.compile could not {what} t-Adam's reduction on this machine "
-        f"({type(error).__name__}: {cause}); inductor needs a working C++ compiler (or use compiled=False)"
-    )
+    return compiled_step.compile_error(error, "t-Adam's reduction", "build" if at_first_step else "build or run")
 
 
 def t_momentum_weights(

@@ -57,7 +57,7 @@ def test_the_functional_steps_as_the_class_to_the_bit(path: str, k_dof: float, w
             **PATHS[path],
             workspace=workspace,
             replacement_counters=counters,
-            compiled=chunking == "compiled",
+            compiled=chunking in ("compiled", "generated"),
             **hyperparameters,
         )  # type: ignore[arg-type]
     for a, b in zip(ours, theirs):

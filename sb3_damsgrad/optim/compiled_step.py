@@ -1,0 +1,194 @@
+"""td-AmsGrad's whole step over the small CPU tensors of a bucket, as one loop nest that inductor generates.
+
+At SB3's sizes (tensors of a few thousand elements) the eager td-AmsGrad step is some thirty torch ops
+of a few µs each, whatever the tensors' size. With ``compiled=True`` the CPU tensors of one dtype of up
+to :data:`MAX_NUMEL` elements each take one function that ``torch.compile`` turns into one C++ kernel:
+per tensor, the t-momentum's distance ``sum((g - m)^2 / (v + eps))`` (in float64), the weights'
+scalar algebra, and the update of ``m``, ``v``, ``v_max`` and the parameter.
+
+Each set of hyperparameters and tensor layouts gets its own copy of the function, with its own code
+object: dynamo counts recompiles per code object (8 by default, then runs the function eagerly, with
+other rounding), so one graph per copy keeps a process's steps on the same kernel. The learning
+rate and the step counts are inputs (a tensor of per-tensor scalars), not constants: a schedule
+recompiles nothing.
+"""
+
+from __future__ import annotations
+
+import itertools
+import types
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import cast
+
+import torch
+from torch import Tensor
+
+__all__ = ["MAX_NUMEL", "Constants", "GeneratedStep", "compile_error", "generated_update", "serves"]
+
+#: the tensors the generated step takes: up to this many elements (larger ones keep their path,
+#: where a loop per tensor reads g, m and v twice)
+MAX_NUMEL = 1 << 16
+#: the dtypes it takes (half precision keeps the eager path, whose t-momentum accumulates in float32)
+DTYPES = (torch.float32, torch.float64)
+#: inductor's options for it: no size asserts (one per tensor: about a third of a 64x64 step), and
+#: small intermediates (each tensor's weight) computed once into a buffer, not again per element
+_INDUCTOR_OPTIONS = {"size_asserts": False, "realize_reads_threshold": 1}
+
+
+@dataclass(frozen=True)
+class Constants:
+    """What a generated step is specialized on, besides the tensors' layouts.
+
+    :param beta1: decay rate of the first momentum
+    :param beta2: decay rate of the second momentum
+    :param beta3: decay rate of the maximum second momentum
+    :param eps: term added to the denominator and to ``v`` in the distance
+    :param k_dof: t-Adam's degrees of freedom per element (finite)
+    :param weight_decay: L2 penalty added to the gradient
+    :param counts: each tensor's number of elements, an empty tensor counted as 1
+    :param positions: the tensors' rows in the weights' vector (``None``: all of its rows, in order)
+    :param track: whether the step adds each tensor's number of replaced ``v_max`` to a counter
+    """
+
+    beta1: float
+    beta2: float
+    beta3: float
+    eps: float
+    k_dof: float
+    weight_decay: float
+    counts: tuple[float, ...]
+    positions: tuple[int, ...] | None
+    track: bool
+
+
+def serves(params: Sequence[Tensor]) -> bool:
+    """Whether the generated step can take tensors of this bucket (one device and dtype): CPU tensors
+    of :data:`DTYPES`, with dynamo on and not being traced itself."""
+    first = params[0]
+    if first.device.type != "cpu" or first.dtype not in DTYPES or torch._dynamo.config.disable:
+        return False
+    return not torch.compiler.is_compiling()
+
+
+def _update_function(constants: Constants) -> Callable[..., None]:
+    """The step over lists of tensors that dynamo traces, with ``constants`` built in."""
+    beta1, beta2, beta3, eps, k_dof = constants.beta1, constants.beta2, constants.beta3, constants.eps, constants.k_dof
+    weight_decay, positions, track = constants.weight_decay, constants.positions, constants.track
+    counts_values = constants.counts
+
+    def update(
+        params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
+        max_exp_avg_sqs: list[Tensor], weights: Tensor, scalars: Tensor, counters: list[Tensor],
+    ) -> None:  # fmt: skip
+        if weight_decay != 0:
+            grads = [g + weight_decay * p for p, g in zip(params, grads)]
+        sums = []
+        for g, m, v in zip(grads, exp_avgs, exp_avg_sqs):
+            terms = (g - m).square() / (v + eps)
+            # NaN terms as 0, infinite ones kept (see t_momentum.squared_distances)
+            sums.append(torch.where(terms == terms, terms, 0.0).sum(dtype=torch.float64))
+        counts = torch.tensor(counts_values, dtype=torch.float64)
+        w = counts * (k_dof + 1.0) / (torch.stack(sums) + counts * k_dof)
+        old = weights if positions is None else weights[list(positions)]
+        totals = old.double() + w
+        # 0 / 0 where W = 0 (beta1 = 0) meets w = 0 (an infinite distance): m stays
+        factors = torch.nan_to_num(w / totals, nan=0.0).to(params[0].dtype)
+        step_sizes, bias_corrections = scalars.to(params[0].dtype).unbind(1)
+        for i, (p, g, m, v, v_max) in enumerate(zip(params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs)):
+            m.lerp_(g, factors[i])
+            v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
+            v_max.copy_(torch.maximum(v_max * beta3 if beta3 != 1.0 else v_max, v))
+            if track:
+                counters[i].add_(torch.eq(v_max, v).sum())
+            p.sub_(step_sizes[i] * (m / (v_max.sqrt() / bias_corrections[i] + eps)))
+        # last: in float64, totals can alias the weights (old.double() is old), and inductor would read them
+        # in the loops above after this write
+        if positions is None:
+            weights.copy_(totals * beta1)
+        else:
+            weights[list(positions)] = (totals * beta1).to(weights.dtype)
+
+    return update
+
+
+class GeneratedStep:
+    """One compiled step for a set of :class:`Constants` and tensor layouts: called as the function
+    it compiles, ``(params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, weights, scalars, counters)``.
+
+    It is compiled once, on copies of the tensors it is built for, so that a build that fails (no C++
+    compiler) changes none of them. Its calls then go to inductor's compiled function directly, past
+    dynamo's guards (about 60 µs for SB3's 13 tensors, more than inductor's kernel takes): the
+    caller passes tensors of the layouts it was built for, which :func:`generated_update` keys it on.
+
+    :param constants: what the step is specialized on
+    :param tensors: the five lists, then the weights' vector, the scalars and the counters (as in a call)
+    """
+
+    def __init__(self, constants: Constants, tensors: Sequence[Sequence[Tensor]]) -> None:
+        function = _update_function(constants)
+        code = function.__code__.replace(co_name=f"generated_update_{next(_COPIES)}")
+        copy = types.FunctionType(code, function.__globals__, code.co_name, None, function.__closure__)
+        captured: list[tuple[Callable[..., object], list[int]]] = []
+
+        def backend(graph: torch.fx.GraphModule, example_inputs: list[Tensor]) -> Callable[..., object]:
+            from torch._inductor.compile_fx import compile_fx
+
+            compiled = cast(Callable[..., object], compile_fx(graph, example_inputs, config_patches=_INDUCTOR_OPTIONS))
+            captured.append((compiled, [id(t) for t in example_inputs]))
+            return compiled
+
+        copies = [[t.clone(memory_format=torch.preserve_format) for t in group] for group in tensors]
+        with torch.no_grad():
+            step = torch.compile(copy, backend=backend, fullgraph=True, dynamic=False)
+            step(*copies[:5], copies[5][0], copies[6][0], copies[7])
+        if len(captured) != 1:
+            raise RuntimeError(f"dynamo built {len(captured)} graphs for one generated step")
+        compiled, ids = captured[0]
+        positions = {id(t): i for i, t in enumerate(t for group in copies for t in group)}
+        self._order = [positions[i] for i in ids]  # (a graph input that is none of ours would raise here)
+        self._compiled = compiled
+
+    @torch.no_grad()
+    def __call__(
+        self, params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
+        max_exp_avg_sqs: list[Tensor], weights: Tensor, scalars: Tensor, counters: list[Tensor],
+    ) -> None:  # fmt: skip
+        flat = [*params, *grads, *exp_avgs, *exp_avg_sqs, *max_exp_avg_sqs, weights, scalars, *counters]
+        self._compiled(*[flat[i] for i in self._order])
+
+
+_COMPILED: dict[tuple[object, ...], GeneratedStep] = {}
+_COPIES = itertools.count()
+
+
+def generated_update(constants: Constants, tensors: Sequence[Sequence[Tensor]]) -> GeneratedStep:
+    """The compiled step for ``constants`` and the layouts of ``tensors``, built on first use (see
+    :class:`GeneratedStep`); it serves any tensors of the same layouts.
+
+    :param constants: what the step is specialized on
+    :param tensors: the tensors of a call: params, grads, m, v and v_max (lists), then ``[weights]``,
+        ``[scalars]`` and the counters: ``weights`` the vector of every ``W`` (updated in place),
+        ``scalars`` a float64 tensor of one row ``(lr / (1 - beta1^t), sqrt(1 - beta2^t))`` per
+        tensor, the counters int64 scalars (with ``track``, else none)
+    """
+    layouts = tuple((t.dtype, tuple(t.shape), t.stride()) for group in tensors for t in group)
+    key = (constants, layouts, torch.get_num_threads())
+    if key not in _COMPILED:
+        _COMPILED[key] = GeneratedStep(constants, tensors)
+    return _COMPILED[key]
+
+
+def compile_error(error: Exception, what: str = "td-AmsGrad's generated step", action: str = "build") -> RuntimeError:
+    """The error of a compile that failed, with the first line of inductor's (the rest is dynamo's advice
+    on logging).
+
+    :param error: what the compile (or the compiled function) raised
+    :param what: what was compiled
+    :param action: what could not be done (``"build"``, or ``"build or run"`` where the run may have failed)
+    """
+    cause = str(error).strip().splitlines()[0] if str(error).strip() else ""
+    return RuntimeError(
+        f"compiled=True: torch.compile could not {action} {what} on this machine "
+        f"({type(error).__name__}: {cause}); inductor needs a working C++ compiler (or use compiled=False)"
+    )
