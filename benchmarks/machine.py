@@ -17,6 +17,7 @@ MEASURED_MODULES = (
     "optim/damsgrad.py",
     "optim/functional.py",
     "optim/t_momentum.py",
+    "optim/compiled_step.py",
     "optim/presets.py",
     "sb3/callbacks.py",
     "sb3/swap.py",

@@ -9,7 +9,7 @@ scalar algebra, and the update of ``m``, ``v``, ``v_max`` and the parameter.
 Each set of hyperparameters and tensor layouts gets its own copy of the function, with its own code
 object: dynamo counts recompiles per code object (8 by default, then runs the function eagerly, with
 other rounding), so one graph per copy keeps a process's steps on the same kernel. The learning
-rate and the step counts are inputs (a tensor of per-tensor scalars), not constants: a schedule
+rate and the step counts are inputs (a tensor of the scalars they give), not constants: a schedule
 recompiles nothing.
 """
 
@@ -79,7 +79,7 @@ def _update_function(constants: Constants) -> Callable[..., None]:
 
     def update(
         params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
-        max_exp_avg_sqs: list[Tensor], weights: Tensor, scalars: Tensor, counters: list[Tensor],
+        max_exp_avg_sqs: list[Tensor], weights: Tensor, scalars: Tensor, counters: list[Tensor], steps: list[Tensor],
     ) -> None:  # fmt: skip
         if weight_decay != 0:
             grads = [g + weight_decay * p for p, g in zip(params, grads)]
@@ -92,16 +92,22 @@ def _update_function(constants: Constants) -> Callable[..., None]:
         w = counts * (k_dof + 1.0) / (torch.stack(sums) + counts * k_dof)
         old = weights if positions is None else weights[list(positions)]
         totals = old.double() + w
-        # 0 / 0 where W = 0 (beta1 = 0) meets w = 0 (an infinite distance): m stays
-        factors = torch.nan_to_num(w / totals, nan=0.0).to(params[0].dtype)
-        step_sizes, bias_corrections = scalars.to(params[0].dtype).unbind(1)
+        # 0 / 0 where W = 0 (beta1 = 0) meets w = 0 (an infinite distance): m stays. A comparison, not
+        # nan_to_num: inductor computes each tensor's factor again at every vector of its loop
+        factors = w / totals
+        factors = torch.where(factors == factors, factors, 0.0).to(params[0].dtype)
+        # one pair for every tensor, or one row per tensor
+        pairs = scalars.to(params[0].dtype)
+        rows = list(pairs.unbind(0)) if pairs.dim() == 2 else [pairs] * len(params)
         for i, (p, g, m, v, v_max) in enumerate(zip(params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs)):
-            m.lerp_(g, factors[i])
+            m.add_(factors[i] * (g - m))
             v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
             v_max.copy_(torch.maximum(v_max * beta3 if beta3 != 1.0 else v_max, v))
             if track:
                 counters[i].add_(torch.eq(v_max, v).sum())
-            p.sub_(step_sizes[i] * (m / (v_max.sqrt() / bias_corrections[i] + eps)))
+            p.sub_(rows[i][0] * (m / (v_max.sqrt() / rows[i][1] + eps)))
+        for step in steps:
+            step.add_(1.0)
         # last: in float64, totals can alias the weights (old.double() is old), and inductor would read them
         # in the loops above after this write
         if positions is None:
@@ -114,7 +120,7 @@ def _update_function(constants: Constants) -> Callable[..., None]:
 
 class GeneratedStep:
     """One compiled step for a set of :class:`Constants` and tensor layouts: called as the function
-    it compiles, ``(params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, weights, scalars, counters)``.
+    it compiles, ``(params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, weights, scalars, counters, steps)``.
 
     It is compiled once, on copies of the tensors it is built for, so that a build that fails (no C++
     compiler) changes none of them. Its calls then go to inductor's compiled function directly, past
@@ -122,7 +128,7 @@ class GeneratedStep:
     caller passes tensors of the layouts it was built for, which :func:`generated_update` keys it on.
 
     :param constants: what the step is specialized on
-    :param tensors: the five lists, then the weights' vector, the scalars and the counters (as in a call)
+    :param tensors: the five lists, then the weights' vector, the scalars, the counters and the steps (as in a call)
     """
 
     def __init__(self, constants: Constants, tensors: Sequence[Sequence[Tensor]]) -> None:
@@ -138,10 +144,10 @@ class GeneratedStep:
             captured.append((compiled, [id(t) for t in example_inputs]))
             return compiled
 
-        copies = [[t.clone(memory_format=torch.preserve_format) for t in group] for group in tensors]
         with torch.no_grad():
+            copies = [[t.detach().clone(memory_format=torch.preserve_format) for t in group] for group in tensors]
             step = torch.compile(copy, backend=backend, fullgraph=True, dynamic=False)
-            step(*copies[:5], copies[5][0], copies[6][0], copies[7])
+            step(*copies[:5], copies[5][0], copies[6][0], copies[7], copies[8])
         if len(captured) != 1:
             raise RuntimeError(f"dynamo built {len(captured)} graphs for one generated step")
         compiled, ids = captured[0]
@@ -152,9 +158,9 @@ class GeneratedStep:
     @torch.no_grad()
     def __call__(
         self, params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
-        max_exp_avg_sqs: list[Tensor], weights: Tensor, scalars: Tensor, counters: list[Tensor],
+        max_exp_avg_sqs: list[Tensor], weights: Tensor, scalars: Tensor, counters: list[Tensor], steps: list[Tensor],
     ) -> None:  # fmt: skip
-        flat = [*params, *grads, *exp_avgs, *exp_avg_sqs, *max_exp_avg_sqs, weights, scalars, *counters]
+        flat = [*params, *grads, *exp_avgs, *exp_avg_sqs, *max_exp_avg_sqs, weights, scalars, *counters, *steps]
         self._compiled(*[flat[i] for i in self._order])
 
 
@@ -169,8 +175,9 @@ def generated_update(constants: Constants, tensors: Sequence[Sequence[Tensor]]) 
     :param constants: what the step is specialized on
     :param tensors: the tensors of a call: params, grads, m, v and v_max (lists), then ``[weights]``,
         ``[scalars]`` and the counters: ``weights`` the vector of every ``W`` (updated in place),
-        ``scalars`` a float64 tensor of one row ``(lr / (1 - beta1^t), sqrt(1 - beta2^t))`` per
-        tensor, the counters int64 scalars (with ``track``, else none)
+        ``scalars`` a float64 pair ``(lr / (1 - beta1^t), sqrt(1 - beta2^t))`` for every tensor, or
+        one such row per tensor, the counters int64 scalars (with ``track``, else none), the steps the
+        step counts it adds 1 to (float32 ones; else none, and the caller counts them)
     """
     layouts = tuple((t.dtype, tuple(t.shape), t.stride()) for group in tensors for t in group)
     key = (constants, layouts, torch.get_num_threads())

@@ -23,13 +23,11 @@ from torch import Tensor
 from torch.optim.optimizer import _default_to_fused_or_foreach, _get_fused_kernels_supported_devices, _get_value
 
 from sb3_damsgrad.optim import compiled_step, t_momentum
+from sb3_damsgrad.optim.fused_kernels import fused_adam, masked_t_kernels, t_kernels
 from sb3_damsgrad.optim.t_momentum import HALF_DTYPES, DistanceCache, accumulation_dtype, distance_cache
 
 __all__ = ["IMPLEMENTATIONS", "Workspace", "check_fused", "damsgrad", "damsgrad_workspace", "select_path"]
 
-#: the fused path's t-momentum runs torch's kernel with this beta1 (see _fused_damsgrad): the float32
-#: number closest below 1, so the kernel's own (1 - beta1) * g is as small as a float32 kernel can take
-_KERNEL_BETA1 = 1.0 - 2.0**-24
 #: the devices whose fused Adam kernel computes its bias corrections in float64, as the fused
 #: t-momentum needs (MPS's takes beta1 as a float32), and the devices the default picks fused on
 _T_FUSED_DEVICES = ("cpu", "cuda")
@@ -69,7 +67,8 @@ class GeneratedSplit:
     :param host_steps: the small tensors' step counts on the host (the generated step advances them)
     :param zero_dim: whether any small tensor is 0-dim
     :param large_workspace: the large tensors' workspace (``None``: built at their first step)
-    :param hyperparameters: what ``update`` was built for, the gradients' strides included (``None``: not built yet)
+    :param hyperparameters: what ``update`` was built for, the gradients' strides and the scalars' shape
+        included (``None``: not built yet)
     :param update: the compiled step of the small tensors
     """
 
@@ -82,8 +81,10 @@ class GeneratedSplit:
     update: compiled_step.GeneratedStep | None = None
 
     def __post_init__(self) -> None:
-        #: the generated step's scalars, one row per small tensor, filled on the host at each step
-        self.scalars = torch.zeros((len(self.small), 2), dtype=torch.float64)
+        #: the generated step's scalars, ``(lr / (1 - beta1^t), sqrt(1 - beta2^t))``, filled on the host at each
+        #: step through a NumPy view: one pair while the small tensors share their step count, else one per tensor
+        self.pair = torch.zeros(2, dtype=torch.float64)
+        self.pair_view = self.pair.numpy()
 
     def part(self, tensors: list[Tensor], large: bool = False) -> list[Tensor]:
         """The small (or the large) tensors of ``tensors``, a list over the workspace's tensors."""
@@ -266,11 +267,11 @@ def _takes_generated(
     params: list[Tensor], k_dof: float, compiled: bool, found_inf: Tensor | None, workspace: Workspace | None
 ) -> bool:
     """Whether a foreach or fused step of these tensors (one device and dtype) goes through td-AmsGrad's generated step."""
-    if not compiled or math.isinf(k_dof) or found_inf is not None or not compiled_step.serves(params):
+    if not compiled or math.isinf(k_dof) or found_inf is not None:
         return False
     if workspace is not None and workspace.generated is not None:
-        return True
-    return any(p.numel() <= compiled_step.MAX_NUMEL for p in params)
+        return True  # (checked when it was split)
+    return compiled_step.serves(params) and any(p.numel() <= compiled_step.MAX_NUMEL for p in params)
 
 
 def _generated_step(
@@ -298,7 +299,16 @@ def _generated_step(
         lists = [[t.view(1) if t.dim() == 0 else t for t in tensors] for tensors in lists]
     counters = [] if replacement_counters is None else part(replacement_counters)
     stack, copy_back = _t_weights_of(t_weights, workspace)
-    hyperparameters = (beta1, beta2, beta3, eps, k_dof, weight_decay, bool(counters), list(map(Tensor.stride, lists[1])))
+    steps = [step + 1.0 for step in split.host_steps]
+    if steps.count(steps[0]) == len(steps):
+        split.pair_view[0], split.pair_view[1] = lr / (1 - beta1 ** steps[0]), (1 - beta2 ** steps[0]) ** 0.5
+        scalars = split.pair
+    else:  # (a tensor added to the group later, or a loaded state of several step counts)
+        scalars = torch.tensor([(lr / (1 - beta1**step), (1 - beta2**step) ** 0.5) for step in steps], dtype=torch.float64)
+    # float32 step counts are counted in the kernel (torch.compile drops writes to 0-dim float64 ones)
+    steps_in_kernel = part(state_steps) if state_steps[0].dtype == torch.float32 and state_steps[0].is_cpu else []
+    layout = (list(map(Tensor.stride, lists[1])), scalars.dim(), bool(counters), bool(steps_in_kernel))
+    hyperparameters = (beta1, beta2, beta3, eps, k_dof, weight_decay, layout)
     if split.hyperparameters != hyperparameters:
         constants = compiled_step.Constants(
             beta1=beta1, beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay,
@@ -306,7 +316,8 @@ def _generated_step(
             positions=None if not split.large else tuple(split.small), track=bool(counters),
         )  # fmt: skip
         try:
-            split.update = compiled_step.generated_update(constants, [*lists, [stack], [split.scalars], counters])
+            tensors = [*lists, [stack], [scalars], counters, steps_in_kernel]
+            split.update = compiled_step.generated_update(constants, tensors)
         except Exception as error:  # inductor's failures (no compiler, a broken toolchain) share no type
             raise compiled_step.compile_error(error) from error
         split.hyperparameters = hyperparameters
@@ -321,19 +332,15 @@ def _generated_step(
             replacement_counters=None if replacement_counters is None else split.part(replacement_counters, large=True),
         )  # fmt: skip
         stack, copy_back = _t_weights_of(t_weights, workspace)  # the large tensors' W moved
-    steps = split.host_steps = [step + 1.0 for step in split.host_steps]
-    rows = split.scalars.numpy()
-    if steps.count(steps[0]) == len(steps):
-        rows[:] = (lr / (1 - beta1 ** steps[0]), (1 - beta2 ** steps[0]) ** 0.5)
-    else:
-        rows[:] = [(lr / (1 - beta1**step), (1 - beta2**step) ** 0.5) for step in steps]
     params_, grads_, exp_avgs_, exp_avg_sqs_, max_exp_avg_sqs_ = lists
     cast(compiled_step.GeneratedStep, split.update)(
-        params_, grads_, exp_avgs_, exp_avg_sqs_, max_exp_avg_sqs_, stack, split.scalars, counters
+        params_, grads_, exp_avgs_, exp_avg_sqs_, max_exp_avg_sqs_, stack, scalars, counters, steps_in_kernel
     )
     if copy_back:
         torch._foreach_copy_(t_weights, list(stack.unbind()))
-    _increment_steps(part(state_steps))
+    split.host_steps = steps
+    if not steps_in_kernel:
+        _increment_steps(part(state_steps))
 
 
 def _single_tensor_damsgrad(
@@ -498,117 +505,14 @@ def _fused_damsgrad(
         kernel["found_inf"] = found_inf
     everything = list(range(len(params)))
     if math.isinf(k_dof):
-        _fused_adam(lists, everything, lr=lr, beta1=beta1, **kernel)
+        fused_adam(lists, everything, lr=lr, beta1=beta1, **kernel)
     elif skip is not None:
-        _masked_t_kernels(lists, decayed_grads, one_minus_beta_w, skip, host_steps, lr=lr, beta1=beta1, kernel=kernel)
+        masked_t_kernels(lists, decayed_grads, one_minus_beta_w, skip, host_steps, lr=lr, beta1=beta1, kernel=kernel)
     else:
-        _t_kernels(lists, decayed_grads, one_minus_beta_w, host_steps, lr=lr, beta1=beta1, beta2=beta2, kernel=kernel)
+        t_kernels(lists, decayed_grads, one_minus_beta_w, host_steps, lr=lr, beta1=beta1, beta2=beta2, kernel=kernel)
     del decayed_grads
     if replacement_counters is not None:
         _count_replacements(replacement_counters, exp_avg_sqs, max_exp_avg_sqs, found_inf)
-
-
-def _t_kernels(
-    lists: tuple[list[Tensor], ...], decayed_grads: list[Tensor], one_minus_beta_w: Tensor, host_steps: list[float],
-    *, lr: float, beta1: float, beta2: float, kernel: dict[str, Any],
-) -> None:  # fmt: skip
-    """The kernel calls of the t-momentum's step: each tensor's ``m`` moves by its own ``1 - beta_w``."""
-    params, exp_avgs = lists[0], lists[2]
-    numels = [p.numel() for p in params]
-    everything = list(range(len(params)))
-    eps, weight_decay = kernel["eps"], kernel["weight_decay"]
-    alone: list[int] = []
-    host_weights: list[float] | None = None
-    if params[0].device.type == "cpu":
-        # Reading beta_w costs no device sync on the CPU. In float64: the kernel takes 1 - beta1 from
-        # it, and beta_w near 1 in float32 would round away the digits of 1 - beta_w that weigh an
-        # outlier's gradient.
-        host_weights = one_minus_beta_w.double().tolist()
-        factors = [1.0 - weight for weight in host_weights]
-        for i, n in enumerate(numels):
-            if factors[i] == 1.0:
-                # w = 0 (an infinite distance), or 1 - beta_w below float64's resolution: m stays, where the
-                # kernel's correction would be 0 / 0 and the move of m below would cancel
-                _step_keeping_m(*(tensors[i] for tensors in lists), lr=lr, beta1=beta1, beta2=beta2, eps=eps,
-                                weight_decay=weight_decay)  # fmt: skip
-                alone.append(i)
-            elif n > t_momentum._CHUNK or factors[i] > _KERNEL_BETA1:
-                # A large CPU tensor steps on its own with beta_w as the kernel's beta1, which saves a pass
-                # over m; so does one whose 1 - beta_w is below the kernel's 1 - b, whose move of m would cancel
-                correction = _bias_correction_ratio(factors[i], beta1, host_steps[i])
-                _fused_adam(lists, [i], lr=lr * correction, beta1=factors[i], **kernel)
-                alone.append(i)
-    rest = [i for i in everything if i not in alone] if alone else everything
-    if rest:
-        # The kernel applies m <- b * m + (1 - b) * g with b = _KERNEL_BETA1. Moving m beforehand
-        # to m' = m + c * (g - m), c = ((1 - beta_w) - (1 - b)) / b, makes that
-        # beta_w * m + (1 - beta_w) * g. With b close to 1, c lies in (-2^-24, 1]: m' barely
-        # extrapolates, so an outlier's g costs m only about 2^-48 |g| to cancellation (with
-        # b = beta1 = 0.9 its c would be near 1 - 1 / 0.9, and m' as large as 0.1 |g|). c is taken
-        # from 1 - beta_w, not as 1 - beta_w / b, which cancels for beta_w near 1.
-        pre_weights: list[float] | tuple[Tensor, ...]
-        if host_weights is not None and params[0].dtype not in HALF_DTYPES:
-            # on the host, in float64 (a list of numbers: four tensor ops fewer, each a few µs on SB3's sizes)
-            pre_weights = [(host_weights[i] - (1.0 - _KERNEL_BETA1)) / _KERNEL_BETA1 for i in rest]
-        else:
-            rest_weights = one_minus_beta_w[rest] if alone else one_minus_beta_w
-            pre_weights = ((rest_weights - (1.0 - _KERNEL_BETA1)) / _KERNEL_BETA1).to(params[0].dtype).unbind()
-        torch._foreach_lerp_([exp_avgs[i] for i in rest], [decayed_grads[i] for i in rest], pre_weights)
-        # the lr's correction depends on the step count
-        by_step: dict[float, list[int]] = {}
-        for i in rest:
-            by_step.setdefault(host_steps[i], []).append(i)
-        for step, indices in by_step.items():
-            correction = _bias_correction_ratio(_KERNEL_BETA1, beta1, step)
-            _fused_adam(lists, indices, lr=lr * correction, beta1=_KERNEL_BETA1, **kernel)
-
-
-def _masked_t_kernels(
-    lists: tuple[list[Tensor], ...], decayed_grads: list[Tensor], one_minus_beta_w: Tensor, skip: Tensor,
-    host_steps: list[float], *, lr: float, beta1: float, kernel: dict[str, Any],
-) -> None:  # fmt: skip
-    """The t-momentum's kernel calls of a step that ``found_inf`` may skip, with no host sync: the move
-    of ``m`` is masked, and the lr's correction is computed on the device from the step counts (which
-    a skipped step leaves as they were). The host's counts of the workspace group the tensors: those
-    of one workspace step together, so a skip shifts them all alike."""
-    params, exp_avgs, state_steps = lists[0], lists[2], lists[5]
-    pre_weights = (one_minus_beta_w - (1.0 - _KERNEL_BETA1)) / _KERNEL_BETA1
-    torch._foreach_lerp_(exp_avgs, decayed_grads, torch.where(skip, 0.0, pre_weights).to(params[0].dtype).unbind())
-    by_step: dict[float, list[int]] = {}
-    for i, step in enumerate(host_steps):
-        by_step.setdefault(step, []).append(i)
-    for indices in by_step.values():
-        count = state_steps[indices[0]].double()
-        correction = (1.0 - count.new_tensor(_KERNEL_BETA1).pow(count)) / (1.0 - count.new_tensor(beta1).pow(count))
-        _fused_adam(lists, indices, lr=lr * correction, beta1=_KERNEL_BETA1, **kernel)
-
-
-def _step_keeping_m(
-    param: Tensor, grad: Tensor, exp_avg: Tensor, exp_avg_sq: Tensor, max_exp_avg_sq: Tensor, step_t: Tensor,
-    *, lr: float, beta1: float, beta2: float, eps: float, weight_decay: float,
-) -> None:  # fmt: skip
-    """The kernel's step of one CPU tensor with ``m`` as it is (``beta_w = 1``): ``v``, ``v_max``
-    (decayed by ``beta3`` and its step counted already) and the parameter."""
-    if weight_decay != 0:
-        grad = grad.add(param, alpha=weight_decay)
-    exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
-    torch.maximum(max_exp_avg_sq, exp_avg_sq, out=max_exp_avg_sq)
-    step = step_t.item()
-    denom = (max_exp_avg_sq.sqrt() / (1 - beta2**step) ** 0.5).add_(eps)
-    param.addcdiv_(exp_avg, denom, value=-lr / (1 - beta1**step))
-
-
-def _bias_correction_ratio(kernel_beta1: float, beta1: float, step: float) -> float:
-    """``(1 - kernel_beta1**t) / (1 - beta1**t)``: torch's kernel divides ``lr`` by the first, so ``lr``
-    times this ratio divides the step by the second, the bias correction of the paper's ``beta1``."""
-    return (1.0 - kernel_beta1**step) / (1.0 - beta1**step)
-
-
-def _fused_adam(lists: tuple[list[Tensor], ...], indices: list[int], **hyperparameters: Any) -> None:
-    """torch's fused Adam kernel on the tensors at ``indices`` of each list (params, grads, m, v, v_max, steps)."""
-    if len(indices) != len(lists[0]):
-        lists = tuple([tensors[i] for i in indices] for tensors in lists)
-    torch._fused_adam_(*lists, **hyperparameters)
 
 
 _StepFunction = Callable[..., None]

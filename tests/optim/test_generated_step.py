@@ -213,3 +213,38 @@ def test_a_group_whose_hyperparameters_change_gets_a_step_built_for_them() -> No
         reference.step(grads)
     for p, want in zip(params, reference.params):
         np.testing.assert_allclose(p.numpy(), want, rtol=1e-12, atol=1e-12)
+
+
+def test_float64_step_counts_are_counted_outside_the_kernel() -> None:
+    """With float64 as torch's default dtype the step counts are float64 scalars, which torch.compile
+    would not write to (torch 2.13): they are counted outside the kernel, and the step follows the reference."""
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        with np.errstate(invalid="ignore"):
+            params, optimizer, reference = _run("foreach", torch.float64, CASES["td-amsgrad"])
+    finally:
+        torch.set_default_dtype(default)
+    assert all(optimizer.state[p]["step"].dtype == torch.float64 for p in params)
+    assert all(optimizer.state[p]["step"].item() == 12 for p in params)
+    for p, want in zip(params, reference.params):
+        np.testing.assert_allclose(p.numpy(), want, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("path", FAST_PATHS)
+def test_tensors_of_different_step_counts_take_their_own_bias_corrections(path: str) -> None:
+    """A parameter given its first gradient later than the others has fewer steps: each tensor takes
+    the bias correction of its own count, as on the eager path."""
+    results = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        params = [torch.randn(4, 3, dtype=torch.float64), torch.randn(3, dtype=torch.float64)]
+        optimizer = DAmsGrad(params, lr=1e-2, k_dof=1.0, compiled=compiled, **PATHS[path])
+        for step in range(6):
+            for i, p in enumerate(params):
+                p.grad = torch.randn_like(p) if i == 0 or step >= 3 else None
+            optimizer.step()
+        assert [optimizer.state[p]["step"].item() for p in params] == [6, 3]
+        results.append(params)
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
