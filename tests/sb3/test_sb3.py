@@ -610,6 +610,26 @@ def test_an_agent_with_the_compiled_reduction_saves_loads_and_keeps_it(tmp_path:
     assert 90_000 in compiled_calls
 
 
+def test_an_agent_with_compiled_true_takes_the_generated_step_and_resumes(tmp_path: Path) -> None:
+    """SB3's small networks take td-AmsGrad's generated step (every tensor under 65,536 elements), the
+    replacement callback reads its counts, and a loaded agent's optimizers continue from the saved state."""
+    model = make_model("sac", optimizer_class=TdAmsGrad, optimizer_kwargs=dict(compiled=True, beta3=0.999))
+    rates = VmaxReplacementCallback(log_freq=16)
+    model.learn(96, callback=rates)
+    optimizers = {name: opt for name, opt in agent_optimizers(model).items() if name != ENTROPY}
+    for opt in optimizers.values():
+        buckets = [bucket for _, cached in opt._cache.values() for bucket in cached]
+        assert buckets and all(bucket.workspace.generated is not None for bucket in buckets)
+    assert all(0.0 <= rate <= 1.0 for rate in model.logger.name_to_value.values() if isinstance(rate, float))
+    model.save(tmp_path / "agent")
+    loaded = SAC.load(tmp_path / "agent", env=model.get_env(), device="cpu")
+    for name, opt in optimizers.items():
+        assert_same_optimizer_state(opt, agent_optimizers(loaded)[name])
+    loaded.learn(32, reset_num_timesteps=False, callback=VmaxReplacementCallback(log_freq=16))
+    steps = {name: [s["step"].item() for s in opt.state.values()] for name, opt in optimizers.items()}
+    assert all(all(step > 0 for step in counts) for counts in steps.values())
+
+
 def test_the_default_swap_after_load_resumes_the_saved_entropy_optimizer_as_trained(tmp_path: Path) -> None:
     kwargs = dict(beta3=0.9995)
     model = make_model("sac", optimizer_class=DAmsGrad, optimizer_kwargs=kwargs)
