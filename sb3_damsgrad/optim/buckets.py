@@ -11,8 +11,9 @@ import torch
 from torch import Tensor
 from torch.optim.optimizer import _get_scalar_dtype
 
-from sb3_damsgrad.optim.functional import Workspace, _like, damsgrad_workspace
+from sb3_damsgrad.optim.functional import _like
 from sb3_damsgrad.optim.t_momentum import initial_t_weight
+from sb3_damsgrad.optim.workspace import Workspace, damsgrad_workspace
 
 __all__ = ["STATE_KEYS", "Bucket", "build_bucket"]
 

@@ -1,10 +1,11 @@
-"""td-AmsGrad's whole step over the small CPU tensors of a bucket, as one loop nest that inductor generates.
+"""The whole step of CPU tensors as one loop nest that inductor generates (``compiled=True``).
 
 At SB3's sizes (tensors of a few thousand elements) the eager td-AmsGrad step is some thirty torch ops
-of a few µs each, whatever the tensors' size. With ``compiled=True`` the CPU tensors of one dtype of up
-to :data:`MAX_NUMEL` elements each take one function that ``torch.compile`` turns into one C++ kernel:
-per tensor, the t-momentum's distance ``sum((g - m)^2 / (v + eps))`` (in float64), the weights'
-scalar algebra, and the update of ``m``, ``v``, ``v_max`` and the parameter.
+of a few µs each, whatever the tensors' size. With ``compiled=True`` the CPU tensors of one dtype take
+one function that ``torch.compile`` turns into one C++ kernel: per tensor, t-Adam's distance
+``sum((g - m)^2 / (v + eps))`` (in float64) and its weights' scalar algebra (for a finite ``k_dof``,
+over tensors of up to :data:`MAX_NUMEL` elements), then the update of ``m``, ``v``, ``v_max`` and the
+parameter in one pass, with the ``beta3`` decay inside it.
 
 Each set of hyperparameters and tensor layouts gets its own copy of the function, with its own code
 object: dynamo counts recompiles per code object (8 by default, then runs the function eagerly, with
@@ -16,6 +17,7 @@ recompiles nothing.
 from __future__ import annotations
 
 import itertools
+import math
 import types
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -26,8 +28,8 @@ from torch import Tensor
 
 __all__ = ["MAX_NUMEL", "Constants", "GeneratedStep", "compile_error", "generated_update", "serves"]
 
-#: the tensors the generated step takes: up to this many elements (larger ones keep their path,
-#: where a loop per tensor reads g, m and v twice)
+#: the tensors the generated step takes with a finite k_dof: up to this many elements (larger ones keep
+#: their path, where a loop per tensor reads g, m and v twice)
 MAX_NUMEL = 1 << 16
 #: the dtypes it takes (half precision keeps the eager path, whose t-momentum accumulates in float32)
 DTYPES = (torch.float32, torch.float64)
@@ -38,20 +40,19 @@ _INDUCTOR_OPTIONS = {"size_asserts": False, "realize_reads_threshold": 1}
 
 @dataclass(frozen=True)
 class Constants:
-    """What a generated step is specialized on, besides the tensors' layouts.
+    """What a generated step is specialized on, besides the tensors' layouts (``lr`` and ``beta1`` are inputs:
+    schedules set them, torch's ``OneCycleLR`` both).
 
-    :param beta1: decay rate of the first momentum
     :param beta2: decay rate of the second momentum
     :param beta3: decay rate of the maximum second momentum
     :param eps: term added to the denominator and to ``v`` in the distance
-    :param k_dof: t-Adam's degrees of freedom per element (finite)
+    :param k_dof: t-Adam's degrees of freedom per element (``math.inf``: the usual momentum)
     :param weight_decay: L2 penalty added to the gradient
     :param counts: each tensor's number of elements, an empty tensor counted as 1
     :param positions: the tensors' rows in the weights' vector (``None``: all of its rows, in order)
     :param track: whether the step adds each tensor's number of replaced ``v_max`` to a counter
     """
 
-    beta1: float
     beta2: float
     beta3: float
     eps: float
@@ -71,11 +72,39 @@ def serves(params: Sequence[Tensor]) -> bool:
     return not torch.compiler.is_compiling()
 
 
+def _t_factors(
+    grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor], weights: Tensor, beta1: Tensor,
+    constants: Constants,
+) -> list[Tensor]:  # fmt: skip
+    """Each tensor's ``1 - beta_w`` of t-Adam (traced), ``W <- beta1 * (W + w)`` written into ``weights``."""
+    sums = []
+    for g, m, v in zip(grads, exp_avgs, exp_avg_sqs):
+        terms = (g - m).square() / (v + constants.eps)
+        # NaN terms as 0, infinite ones kept (see t_momentum.squared_distances)
+        sums.append(torch.where(terms == terms, terms, 0.0).sum(dtype=torch.float64))
+    counts = torch.tensor(constants.counts, dtype=torch.float64)
+    w = counts * (constants.k_dof + 1.0) / (torch.stack(sums) + counts * constants.k_dof)
+    positions = None if constants.positions is None else list(constants.positions)
+    totals = (weights if positions is None else weights[positions]).double() + w
+    # 0 / 0 where W = 0 (beta1 = 0) meets w = 0 (an infinite distance): m stays. A comparison, not
+    # nan_to_num: inductor computes each tensor's factor again at every vector of its loop
+    factors = w / totals
+    factors = torch.where(factors == factors, factors, 0.0).to(exp_avgs[0].dtype)
+    if positions is None:
+        weights.copy_(totals * beta1)
+    else:
+        weights[positions] = (totals * beta1).to(weights.dtype)
+    return list(factors.unbind())
+
+
 def _update_function(constants: Constants) -> Callable[..., None]:
-    """The step over lists of tensors that dynamo traces, with ``constants`` built in."""
-    beta1, beta2, beta3, eps, k_dof = constants.beta1, constants.beta2, constants.beta3, constants.eps, constants.k_dof
-    weight_decay, positions, track = constants.weight_decay, constants.positions, constants.track
-    counts_values = constants.counts
+    """The step over lists of tensors that dynamo traces, with ``constants`` built in.
+
+    :param constants: what it is specialized on
+    :return: a function of the arguments of :class:`GeneratedStep`
+    """
+    beta2, beta3, eps = constants.beta2, constants.beta3, constants.eps
+    weight_decay, track, t_momentum = constants.weight_decay, constants.track, not math.isinf(constants.k_dof)
 
     def update(
         params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
@@ -83,22 +112,15 @@ def _update_function(constants: Constants) -> Callable[..., None]:
     ) -> None:  # fmt: skip
         if weight_decay != 0:
             grads = [g + weight_decay * p for p, g in zip(params, grads)]
-        sums = []
-        for g, m, v in zip(grads, exp_avgs, exp_avg_sqs):
-            terms = (g - m).square() / (v + eps)
-            # NaN terms as 0, infinite ones kept (see t_momentum.squared_distances)
-            sums.append(torch.where(terms == terms, terms, 0.0).sum(dtype=torch.float64))
-        counts = torch.tensor(counts_values, dtype=torch.float64)
-        w = counts * (k_dof + 1.0) / (torch.stack(sums) + counts * k_dof)
-        old = weights if positions is None else weights[list(positions)]
-        totals = old.double() + w
-        # 0 / 0 where W = 0 (beta1 = 0) meets w = 0 (an infinite distance): m stays. A comparison, not
-        # nan_to_num: inductor computes each tensor's factor again at every vector of its loop
-        factors = w / totals
-        factors = torch.where(factors == factors, factors, 0.0).to(params[0].dtype)
-        # one pair for every tensor, or one row per tensor
-        pairs = scalars.to(params[0].dtype)
-        rows = list(pairs.unbind(0)) if pairs.dim() == 2 else [pairs] * len(params)
+        # one row of scalars for every tensor, or one row per tensor: lr / (1 - beta1^t), sqrt(1 - beta2^t), beta1, 1 - beta1
+        first = scalars if scalars.dim() == 1 else scalars[0]
+        rows = (
+            list(scalars.to(params[0].dtype).unbind(0)) if scalars.dim() == 2 else [scalars.to(params[0].dtype)] * len(params)
+        )
+        if t_momentum:
+            factors = _t_factors(grads, exp_avgs, exp_avg_sqs, weights, first[2], constants)
+        else:
+            factors = [row[3] for row in rows]
         for i, (p, g, m, v, v_max) in enumerate(zip(params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs)):
             m.add_(factors[i] * (g - m))
             v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
@@ -108,12 +130,6 @@ def _update_function(constants: Constants) -> Callable[..., None]:
             p.sub_(rows[i][0] * (m / (v_max.sqrt() / rows[i][1] + eps)))
         for step in steps:
             step.add_(1.0)
-        # last: in float64, totals can alias the weights (old.double() is old), and inductor would read them
-        # in the loops above after this write
-        if positions is None:
-            weights.copy_(totals * beta1)
-        else:
-            weights[list(positions)] = (totals * beta1).to(weights.dtype)
 
     return update
 
@@ -175,8 +191,8 @@ def generated_update(constants: Constants, tensors: Sequence[Sequence[Tensor]]) 
     :param constants: what the step is specialized on
     :param tensors: the tensors of a call: params, grads, m, v and v_max (lists), then ``[weights]``,
         ``[scalars]`` and the counters: ``weights`` the vector of every ``W`` (updated in place),
-        ``scalars`` a float64 pair ``(lr / (1 - beta1^t), sqrt(1 - beta2^t))`` for every tensor, or
-        one such row per tensor, the counters int64 scalars (with ``track``, else none), the steps the
+        ``scalars`` a float64 row ``(lr / (1 - beta1^t), sqrt(1 - beta2^t), beta1, 1 - beta1)`` for
+        every tensor, or one such row per tensor, the counters int64 scalars (with ``track``, else none), the steps the
         step counts it adds 1 to (float32 ones; else none, and the caller counts them)
     """
     layouts = tuple((t.dtype, tuple(t.shape), t.stride()) for group in tensors for t in group)
@@ -186,7 +202,7 @@ def generated_update(constants: Constants, tensors: Sequence[Sequence[Tensor]]) 
     return _COMPILED[key]
 
 
-def compile_error(error: Exception, what: str = "td-AmsGrad's generated step", action: str = "build") -> RuntimeError:
+def compile_error(error: Exception, what: str = "the generated step", action: str = "build") -> RuntimeError:
     """The error of a compile that failed, with the first line of inductor's (the rest is dynamo's advice
     on logging).
 

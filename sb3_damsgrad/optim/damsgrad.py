@@ -22,6 +22,7 @@ distance of ``g`` to ``m`` in units of ``v + eps``, ``beta_w = W / (W + w)``, ``
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable
 from typing import Any, cast
 
@@ -29,7 +30,7 @@ import torch
 from torch import Tensor
 from torch.optim.optimizer import Optimizer, ParamsT, _get_value
 
-from sb3_damsgrad.optim import functional, t_momentum
+from sb3_damsgrad.optim import functional, generated, t_momentum
 from sb3_damsgrad.optim.buckets import Bucket, build_bucket
 from sb3_damsgrad.optim.functional import IMPLEMENTATIONS
 from sb3_damsgrad.optim.nonfinite import nonfinite_flags, raise_on_nonfinite
@@ -56,6 +57,8 @@ __all__ = [
     "validate_learning",
     "validate_track_every",
 ]
+
+_DTYPE_AND_SHAPE = operator.attrgetter("dtype", "shape")
 
 
 class _NoParams:
@@ -94,17 +97,19 @@ class DAmsGrad(Optimizer):
         CUDA with ``k_dof = inf`` only), ``False`` rules it out; ``None`` with ``foreach=None`` picks it
         wherever the kernel takes the parameters on CPU and CUDA (real floating point tensors without
         gaps in memory), else foreach
-    :param compiled: with a finite ``k_dof``, on the foreach and fused paths, let ``torch.compile``
-        generate td-AmsGrad's step on the CPU: the tensors of up to 65,536 elements (float32 and
-        float64) take one generated kernel for the whole step (the t-momentum's reduction, its
-        weights, ``m``, ``v``, ``v_max`` and the parameter), where the eager step is some thirty
-        torch ops: the fastest td-AmsGrad at SB3's sizes. Larger tensors keep their path, with their
-        reduction ``sum((g - m)^2 / (v + eps))`` in one generated loop instead of four torch ops per
-        chunk; both sum in float64. The first step compiles (seconds to tens of seconds per param
-        group and dtype; inductor caches it on disk) and needs what inductor needs, a C++ compiler:
-        where it fails, that step raises a ``RuntimeError`` before changing anything. Half precision,
-        and steps with ``nonfinite="skip"`` on an accelerator, keep the eager path. Off by default,
-        as torch's optimizers never compile unasked
+    :param compiled: on the foreach and fused paths, let ``torch.compile`` generate the step of CPU
+        tensors (float32 and float64) as one kernel: with ``k_dof = inf`` the whole d-AmsGrad step of
+        every tensor in one pass, as torch's fused kernel moves its tensors; with a finite ``k_dof``
+        the whole td-AmsGrad step (the t-momentum's reduction, its weights, ``m``, ``v``, ``v_max``
+        and the parameter) of the tensors of up to 65,536 elements, where the eager step is some
+        thirty torch ops: the fastest td-AmsGrad at SB3's sizes. Larger tensors of a finite
+        ``k_dof`` keep their path, with their reduction ``sum((g - m)^2 / (v + eps))`` in one
+        generated loop instead of four torch ops per chunk; both sum in float64. The first step
+        compiles (seconds to tens of seconds per param group and dtype; inductor caches it on disk)
+        and needs what inductor needs, a C++ compiler: where it fails, that step raises a
+        ``RuntimeError`` before changing anything. Half precision, and steps with
+        ``nonfinite="skip"`` on an accelerator, keep the eager path. Off by default, as torch's
+        optimizers never compile unasked
     :param track_replacements: count how often ``v_max`` is replaced by ``v_t``, for
         :meth:`replacement_rate`; also settable later as the attribute of that name (the SB3
         callback :class:`~sb3_damsgrad.VmaxReplacementCallback` turns it on). Off by default because
@@ -346,7 +351,9 @@ class DAmsGrad(Optimizer):
         # and whether k_dof * numel fits the dtype is checked where they are built; the strides: a parameter
         # laid out anew (channels_last) needs its moments laid out as it is, for the fused kernel
         flags = (group["foreach"], group["fused"], group["compiled"], group["k_dof"])
-        return (*flags, tuple(map(id, params)), tuple(map(Tensor.stride, params)))  # (maps: a few µs less a step)
+        # the dtypes and shapes: a parameter whose .data is replaced keeps its id (the generated step is built for them)
+        layouts = tuple(map(Tensor.stride, params)), tuple(map(_DTYPE_AND_SHAPE, params))
+        return (*flags, tuple(map(id, params)), *layouts)  # (maps: a few µs less a step)
 
     def _cached_buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[Bucket] | None:
         """The group's buckets of the previous step, if they still serve these parameters and state."""
@@ -461,9 +468,13 @@ class DAmsGrad(Optimizer):
                 return loss
             found_inf = None
         track = self.track_replacements and self._steps_taken % self.track_every == 0
-        for index, group, params, grads, buckets in stepped:
-            if buckets is None:
-                buckets = self._buckets(index, group, params)
+        built = [(group, grads, self._buckets(index, group, params) if buckets is None else buckets)
+                 for index, group, params, grads, buckets in stepped]  # fmt: skip
+        # every generated step first: a compile that fails stops the step before any group has stepped
+        for group, grads, buckets in built:
+            if group["compiled"] and found_inf is None:
+                self._prepare_generated(group, grads, buckets, track)
+        for group, grads, buckets in built:
             self._step_group(group, grads, buckets, track, found_inf)
         # last: a step that raised before it changed anything (a compile that failed) is not counted
         self._steps_taken += 1
@@ -498,13 +509,11 @@ class DAmsGrad(Optimizer):
             stepped.append((index, group, params, grads, buckets))
         return stepped
 
-    def _step_group(
-        self, group: dict[str, Any], grads: list[Tensor], buckets: list[Bucket], track: bool,
-        found_inf: dict[torch.device, Tensor] | None,
-    ) -> None:  # fmt: skip
-        """Step a param group's buckets, each on its own path."""
+    @staticmethod
+    def _hyperparameters(group: dict[str, Any]) -> dict[str, Any]:
+        """The group's hyperparameters as the functional takes them."""
         beta1, beta2 = group["betas"]
-        hyperparameters = dict(
+        return dict(
             lr=_get_value(group["lr"]),
             beta1=beta1,
             beta2=beta2,
@@ -512,8 +521,30 @@ class DAmsGrad(Optimizer):
             eps=group["eps"],
             weight_decay=group["weight_decay"],
             k_dof=group["k_dof"],
-            compiled=bool(group["compiled"]),
         )
+
+    def _prepare_generated(self, group: dict[str, Any], grads: list[Tensor], buckets: list[Bucket], track: bool) -> None:
+        """Build the generated steps (``compiled=True``) of a group's buckets, changing nothing."""
+        hyperparameters = self._hyperparameters(group)
+        for bucket in buckets:
+            if bucket.path == "single_tensor":
+                continue
+            if track and len(bucket.counters) != len(bucket.params):
+                bucket.counters = self._replacements.attach(bucket.params)
+            bucket_grads = grads if len(buckets) == 1 else [grads[i] for i in bucket.indices]
+            if generated.takes_generated(bucket.params, group["k_dof"], True, None, bucket.workspace):
+                generated.prepare(
+                    bucket.params, bucket_grads, bucket.exp_avgs, bucket.exp_avg_sqs, bucket.max_exp_avg_sqs,
+                    bucket.state_steps, bucket.t_weights, **hyperparameters, workspace=bucket.workspace,
+                    replacement_counters=bucket.counters if track else None,
+                )  # fmt: skip
+
+    def _step_group(
+        self, group: dict[str, Any], grads: list[Tensor], buckets: list[Bucket], track: bool,
+        found_inf: dict[torch.device, Tensor] | None,
+    ) -> None:  # fmt: skip
+        """Step a param group's buckets, each on its own path."""
+        hyperparameters = dict(self._hyperparameters(group), compiled=bool(group["compiled"]))
         for bucket in buckets:
             if track and len(bucket.counters) != len(bucket.params):
                 bucket.counters = self._replacements.attach(bucket.params)

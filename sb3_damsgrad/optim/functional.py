@@ -12,124 +12,25 @@ the fused path's step counts on the host) is an optional :class:`Workspace` buil
 
 from __future__ import annotations
 
-import functools
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, cast
+from typing import Any
 
 import torch
 from torch import Tensor
 from torch.optim.optimizer import _default_to_fused_or_foreach, _get_fused_kernels_supported_devices, _get_value
 
-from sb3_damsgrad.optim import compiled_step, t_momentum
+from sb3_damsgrad.optim import t_momentum
 from sb3_damsgrad.optim.fused_kernels import fused_adam, masked_t_kernels, t_kernels
-from sb3_damsgrad.optim.t_momentum import HALF_DTYPES, DistanceCache, accumulation_dtype, distance_cache
+from sb3_damsgrad.optim.generated import generated_step, takes_generated
+from sb3_damsgrad.optim.t_momentum import HALF_DTYPES, accumulation_dtype, distance_cache
+from sb3_damsgrad.optim.workspace import Workspace, cpu_scalar, damsgrad_workspace, increment_steps, t_weights_of
 
 __all__ = ["IMPLEMENTATIONS", "Workspace", "check_fused", "damsgrad", "damsgrad_workspace", "select_path"]
 
 #: the devices whose fused Adam kernel computes its bias corrections in float64, as the fused
 #: t-momentum needs (MPS's takes beta1 as a float32), and the devices the default picks fused on
 _T_FUSED_DEVICES = ("cpu", "cuda")
-
-
-@dataclass
-class Workspace:
-    """What a step over the same tensors of one device and dtype reuses; built by :func:`damsgrad_workspace`.
-
-    It serves while the same tensors are passed (each updated in place); build a new one when any
-    of them is replaced, or the tensors are laid out anew in memory.
-
-    :param distances: the t-momentum reduction's index tensors, scratch buffers and chunk views
-        (``None`` with ``k_dof = inf``)
-    :param t_weight_stack: a vector whose rows are the ``t_weights`` passed (their ``unbind()``), so
-        that every ``W`` is updated in one op; ``None``: they are stacked and copied back at each step
-    :param host_steps: the fused path's ``state_steps`` values on the host (the kernel's bias
-        correction needs them, and reading a GPU's would sync); each fused step advances them
-        (``None``: read at the next fused step)
-    :param generated: with ``compiled=True``, how the tensors split between the generated step and
-        their own path (``None``: split at the next such step)
-    """
-
-    distances: DistanceCache | None = None
-    t_weight_stack: Tensor | None = None
-    host_steps: list[float] | None = None
-    generated: GeneratedSplit | None = None
-
-
-@dataclass
-class GeneratedSplit:
-    """A workspace's tensors split between td-AmsGrad's generated step (:mod:`~sb3_damsgrad.optim.compiled_step`)
-    and their own path, with what each part reuses.
-
-    :param small: the positions of the tensors the generated step takes
-    :param large: the positions of the others
-    :param host_steps: the small tensors' step counts on the host (the generated step advances them)
-    :param zero_dim: whether any small tensor is 0-dim
-    :param large_workspace: the large tensors' workspace (``None``: built at their first step)
-    :param hyperparameters: what ``update`` was built for, the gradients' strides and the scalars' shape
-        included (``None``: not built yet)
-    :param update: the compiled step of the small tensors
-    """
-
-    small: list[int]
-    large: list[int]
-    host_steps: list[float]
-    zero_dim: bool = False
-    large_workspace: Workspace | None = None
-    hyperparameters: tuple[object, ...] | None = None
-    update: compiled_step.GeneratedStep | None = None
-
-    def __post_init__(self) -> None:
-        #: the generated step's scalars, ``(lr / (1 - beta1^t), sqrt(1 - beta2^t))``, filled on the host at each
-        #: step through a NumPy view: one pair while the small tensors share their step count, else one per tensor
-        self.pair = torch.zeros(2, dtype=torch.float64)
-        self.pair_view = self.pair.numpy()
-
-    def part(self, tensors: list[Tensor], large: bool = False) -> list[Tensor]:
-        """The small (or the large) tensors of ``tensors``, a list over the workspace's tensors."""
-        if not self.large and not large:
-            return tensors
-        return [tensors[i] for i in (self.large if large else self.small)]
-
-
-def damsgrad_workspace(
-    params: list[Tensor],
-    exp_avgs: list[Tensor],
-    exp_avg_sqs: list[Tensor],
-    state_steps: list[Tensor],
-    t_weights: list[Tensor] | None = None,
-    *,
-    k_dof: float,
-    fused: bool,
-) -> Workspace:
-    """Build a :class:`Workspace` for a step over these tensors (one device and dtype).
-
-    :param params: the parameters
-    :param exp_avgs: each tensor's ``m``
-    :param exp_avg_sqs: each tensor's ``v``
-    :param state_steps: each tensor's step count (read once, for the fused path)
-    :param t_weights: each tensor's ``W``, to stack; the caller then passes the stack's rows as ``t_weights``
-    :param k_dof: t-Adam's degrees of freedom (``math.inf``: no t-momentum)
-    :param fused: whether the fused path will step them
-    """
-    if fused:
-        for tensors in (exp_avgs, exp_avg_sqs):
-            for p, t in zip(params, tensors):
-                if t.stride() != p.stride():
-                    raise ValueError(
-                        f"the fused path needs each moment laid out in memory as its parameter: got strides {t.stride()} "
-                        f"for a parameter's {p.stride()} (make them with torch.zeros_like(param))"
-                    )
-    finite = not math.isinf(k_dof)
-    stack = None
-    if t_weights is not None:
-        stack = torch.stack([w.to(accumulation_dtype(exp_avgs[0].dtype)) for w in t_weights])
-    return Workspace(
-        distances=distance_cache(exp_avgs, exp_avg_sqs) if finite else None,
-        t_weight_stack=stack,
-        host_steps=torch.stack(state_steps).tolist() if fused else None,
-    )
 
 
 def is_dense(tensor: Tensor) -> bool:
@@ -182,12 +83,6 @@ def check_fused(p: Tensor, k_dof: float) -> None:
         )
 
 
-@functools.lru_cache(maxsize=64)
-def _cpu_scalar(value: float, dtype: torch.dtype) -> Tensor:
-    """A 0-dim CPU tensor holding ``value``, made once per value and dtype (making one costs a few µs)."""
-    return torch.tensor(value, dtype=dtype)
-
-
 def _scalar(value: float, like: Tensor) -> float | Tensor:
     """A scalar operand for ``torch._foreach_*`` ops over tensors like ``like``.
 
@@ -198,7 +93,7 @@ def _scalar(value: float, like: Tensor) -> float | Tensor:
     """
     if like.device.type != "cpu":
         return value
-    return _cpu_scalar(value, torch.float64 if like.dtype in HALF_DTYPES else like.dtype)
+    return cpu_scalar(value, torch.float64 if like.dtype in HALF_DTYPES else like.dtype)
 
 
 def _like(param: Tensor, tensor: Tensor) -> Tensor:
@@ -220,23 +115,6 @@ def _count_replacements(
         counter.add_(count if keep is None else count * keep)
 
 
-def _increment_steps(steps: list[Tensor]) -> None:
-    if steps[0].is_cpu:
-        # a CPU tensor scalar takes the fast overload instead of wrapping 1 once per tensor
-        torch._foreach_add_(steps, _cpu_scalar(1.0, steps[0].dtype), alpha=1.0)
-    else:
-        torch._foreach_add_(steps, 1)
-
-
-def _t_weights_of(t_weights: list[Tensor], workspace: Workspace) -> tuple[Tensor, bool]:
-    """The weights as one vector in the accumulation dtype, and whether it must be copied back to ``t_weights``."""
-    if workspace.t_weight_stack is not None:
-        return workspace.t_weight_stack, False
-    distances = workspace.distances
-    acc_dtype = distances.counts.dtype if distances is not None else t_weights[0].dtype
-    return torch.stack([w.to(acc_dtype) for w in t_weights]), True
-
-
 def _t_momentum(
     grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor], t_weights: list[Tensor], workspace: Workspace,
     *, beta1: float, eps: float, k_dof: float, compiled: bool, found_inf: Tensor | None = None,
@@ -244,7 +122,7 @@ def _t_momentum(
     """:func:`~sb3_damsgrad.optim.t_momentum.t_momentum_weights` over the workspace's cache and stack."""
     if workspace.distances is None:
         workspace.distances = distance_cache(exp_avgs, exp_avg_sqs)
-    stack, copy_back = _t_weights_of(t_weights, workspace)
+    stack, copy_back = t_weights_of(t_weights, workspace)
     cache = workspace.distances
     one_minus_beta_w = t_momentum.t_momentum_weights(
         grads,
@@ -261,86 +139,6 @@ def _t_momentum(
     if copy_back:
         torch._foreach_copy_(t_weights, list(stack.unbind()))
     return one_minus_beta_w
-
-
-def _takes_generated(
-    params: list[Tensor], k_dof: float, compiled: bool, found_inf: Tensor | None, workspace: Workspace | None
-) -> bool:
-    """Whether a foreach or fused step of these tensors (one device and dtype) goes through td-AmsGrad's generated step."""
-    if not compiled or math.isinf(k_dof) or found_inf is not None:
-        return False
-    if workspace is not None and workspace.generated is not None:
-        return True  # (checked when it was split)
-    return compiled_step.serves(params) and any(p.numel() <= compiled_step.MAX_NUMEL for p in params)
-
-
-def _generated_step(
-    run: _StepFunction, params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
-    max_exp_avg_sqs: list[Tensor], state_steps: list[Tensor], t_weights: list[Tensor],
-    *, lr: float, beta1: float, beta2: float, beta3: float, eps: float, weight_decay: float, k_dof: float,
-    workspace: Workspace, replacement_counters: list[Tensor] | None, fused: bool,
-) -> None:  # fmt: skip
-    """A step of td-AmsGrad with ``compiled=True``: the small tensors in one generated step, the others
-    on their own path, ``run``. The generated step is built first and the large tensors step before
-    it runs, so that a build or a compile that fails raises before anything changes."""
-    split = workspace.generated
-    if split is None:
-        small = [i for i, p in enumerate(params) if p.numel() <= compiled_step.MAX_NUMEL]
-        large = [i for i, p in enumerate(params) if p.numel() > compiled_step.MAX_NUMEL]
-        split = GeneratedSplit(
-            small, large, host_steps=[float(_get_value(state_steps[i])) for i in small],
-            zero_dim=any(params[i].dim() == 0 for i in small),
-        )  # fmt: skip
-        workspace.generated, workspace.host_steps = split, None  # the split keeps the step counts on the host now
-    part = split.part
-    lists = [part(tensors) for tensors in (params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs)]
-    if split.zero_dim:
-        # as 1-element views: torch.compile drops in-place writes to 0-dim float64 CPU inputs (torch 2.13)
-        lists = [[t.view(1) if t.dim() == 0 else t for t in tensors] for tensors in lists]
-    counters = [] if replacement_counters is None else part(replacement_counters)
-    stack, copy_back = _t_weights_of(t_weights, workspace)
-    steps = [step + 1.0 for step in split.host_steps]
-    if steps.count(steps[0]) == len(steps):
-        split.pair_view[0], split.pair_view[1] = lr / (1 - beta1 ** steps[0]), (1 - beta2 ** steps[0]) ** 0.5
-        scalars = split.pair
-    else:  # (a tensor added to the group later, or a loaded state of several step counts)
-        scalars = torch.tensor([(lr / (1 - beta1**step), (1 - beta2**step) ** 0.5) for step in steps], dtype=torch.float64)
-    # float32 step counts are counted in the kernel (torch.compile drops writes to 0-dim float64 ones)
-    steps_in_kernel = part(state_steps) if state_steps[0].dtype == torch.float32 and state_steps[0].is_cpu else []
-    layout = (list(map(Tensor.stride, lists[1])), scalars.dim(), bool(counters), bool(steps_in_kernel))
-    hyperparameters = (beta1, beta2, beta3, eps, k_dof, weight_decay, layout)
-    if split.hyperparameters != hyperparameters:
-        constants = compiled_step.Constants(
-            beta1=beta1, beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay,
-            counts=tuple(float(max(p.numel(), 1)) for p in lists[0]),
-            positions=None if not split.large else tuple(split.small), track=bool(counters),
-        )  # fmt: skip
-        try:
-            tensors = [*lists, [stack], [scalars], counters, steps_in_kernel]
-            split.update = compiled_step.generated_update(constants, tensors)
-        except Exception as error:  # inductor's failures (no compiler, a broken toolchain) share no type
-            raise compiled_step.compile_error(error) from error
-        split.hyperparameters = hyperparameters
-    if split.large:
-        others = [split.part(tensors, large=True) for tensors in (params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs)]
-        large_steps = split.part(state_steps, large=True)
-        if split.large_workspace is None:
-            split.large_workspace = damsgrad_workspace(others[0], others[2], others[3], large_steps, k_dof=k_dof, fused=fused)
-        run(
-            *others, large_steps, split.part(t_weights, large=True), lr=lr, beta1=beta1, beta2=beta2, beta3=beta3,
-            eps=eps, weight_decay=weight_decay, k_dof=k_dof, compiled=True, workspace=split.large_workspace,
-            replacement_counters=None if replacement_counters is None else split.part(replacement_counters, large=True),
-        )  # fmt: skip
-        stack, copy_back = _t_weights_of(t_weights, workspace)  # the large tensors' W moved
-    params_, grads_, exp_avgs_, exp_avg_sqs_, max_exp_avg_sqs_ = lists
-    cast(compiled_step.GeneratedStep, split.update)(
-        params_, grads_, exp_avgs_, exp_avg_sqs_, max_exp_avg_sqs_, stack, scalars, counters, steps_in_kernel
-    )
-    if copy_back:
-        torch._foreach_copy_(t_weights, list(stack.unbind()))
-    split.host_steps = steps
-    if not steps_in_kernel:
-        _increment_steps(part(state_steps))
 
 
 def _single_tensor_damsgrad(
@@ -400,14 +198,14 @@ def _multi_tensor_damsgrad(
         return
     # a compiled step hands a tensor lr over as it is (this function runs untraced)
     lr = lr.item() if isinstance(lr, Tensor) else lr
-    if _takes_generated(params, k_dof, compiled, found_inf, workspace):
-        _generated_step(
+    if takes_generated(params, k_dof, compiled, found_inf, workspace):
+        generated_step(
             _multi_tensor_damsgrad, params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, state_steps, t_weights,
             lr=lr, beta1=beta1, beta2=beta2, beta3=beta3, eps=eps, weight_decay=weight_decay, k_dof=k_dof,
             workspace=workspace or Workspace(), replacement_counters=replacement_counters, fused=False,
         )  # fmt: skip
         return
-    if workspace is not None:
+    if workspace is not None and workspace.generated is not None and workspace.generated.small:
         workspace.generated = None  # its host step counts would go stale
     if weight_decay != 0:
         grads = list(torch._foreach_add(grads, params, alpha=weight_decay))
@@ -428,7 +226,7 @@ def _multi_tensor_damsgrad(
             compiled=compiled,
         )
         torch._foreach_lerp_(exp_avgs, grads, one_minus_beta_w.to(params[0].dtype).unbind())
-    _increment_steps(state_steps)
+    increment_steps(state_steps)
     torch._foreach_mul_(exp_avg_sqs, beta2)
     torch._foreach_addcmul_(exp_avg_sqs, grads, grads, 1 - beta2)
     del grads
@@ -461,8 +259,8 @@ def _fused_damsgrad(
     found_inf: Tensor | None = None,
 ) -> None:  # fmt: skip
     lr = lr.item() if isinstance(lr, Tensor) else lr
-    if _takes_generated(params, k_dof, compiled, found_inf, workspace):
-        _generated_step(
+    if takes_generated(params, k_dof, compiled, found_inf, workspace):
+        generated_step(
             _fused_damsgrad, params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, state_steps, t_weights,
             lr=lr, beta1=beta1, beta2=beta2, beta3=beta3, eps=eps, weight_decay=weight_decay, k_dof=k_dof,
             workspace=workspace or Workspace(), replacement_counters=replacement_counters, fused=True,
@@ -472,7 +270,8 @@ def _fused_damsgrad(
         workspace = damsgrad_workspace(params, exp_avgs, exp_avg_sqs, state_steps, k_dof=k_dof, fused=True)
     if workspace.host_steps is None:  # the generated step kept them since the workspace was built
         workspace.host_steps = torch.stack(state_steps).tolist()
-    workspace.generated = None  # its host step counts would go stale
+    if workspace.generated is not None and workspace.generated.small:
+        workspace.generated = None  # its host step counts would go stale
     host_steps = workspace.host_steps
     device = params[0].device
     # the kernel pairs elements in memory order: a gradient laid out otherwise than its parameter is copied
@@ -495,7 +294,7 @@ def _fused_damsgrad(
         if skip is not None:
             decay = torch.where(skip, 1.0, torch.tensor(beta3, dtype=torch.float64, device=device))
         torch._foreach_mul_(max_exp_avg_sqs, decay)
-    _increment_steps(state_steps)
+    increment_steps(state_steps)
     if found_inf is not None:
         torch._foreach_sub_(state_steps, [found_inf] * len(state_steps))
     host_steps = workspace.host_steps = [step + 1.0 for step in host_steps]

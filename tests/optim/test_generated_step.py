@@ -18,6 +18,7 @@ from sb3_damsgrad.optim import compiled_step
 #: odd shapes: a 0-dim tensor, an empty one, one element, a matrix, a 3-d block
 SHAPES = [(), (0,), (1,), (5, 3), (2, 3, 4)]
 CASES = {
+    "d-amsgrad": dict(lr=1e-2, betas=(0.9, 0.999), beta3=0.99, eps=1e-8, weight_decay=0.01, k_dof=math.inf),
     "td-amsgrad": dict(lr=1e-2, betas=(0.9, 0.999), beta3=0.999, eps=1e-6, weight_decay=0.01, k_dof=1.0),
     "amsgrad-end": dict(lr=1e-2, betas=(0.8, 0.99), beta3=1.0, eps=1e-8, weight_decay=0.0, k_dof=3.5),
     "beta1-zero": dict(lr=3e-3, betas=(0.0, 0.99), beta3=0.9, eps=1e-6, weight_decay=0.0, k_dof=2.0),
@@ -122,6 +123,27 @@ def test_the_generated_step_counts_replacements_as_the_eager_one(path: str) -> N
         counts = optimizer.replacement_counts()
         rates.append([(count.replaced, count.total) for count in counts])
     assert rates[0] == rates[1]
+
+
+@pytest.mark.parametrize("path", FAST_PATHS)
+def test_with_an_infinite_k_dof_every_tensor_takes_the_generated_step(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """d-AmsGrad's step is one pass whatever a tensor's size: none keeps its own path."""
+    monkeypatch.setattr(compiled_step, "MAX_NUMEL", 4)
+    shapes = [(3,), (4, 5), (7, 7)]
+    kwargs = CASES["d-amsgrad"]
+    init = [np.random.default_rng(i).normal(size=s) for i, s in enumerate(shapes)]
+    params = [torch.tensor(x) for x in init]
+    optimizer = DAmsGrad(params, **kwargs, compiled=True, **PATHS[path])  # type: ignore[arg-type]
+    reference = ReferenceDAmsGrad(init, **kwargs)
+    for grads in _gradients(8, [*shapes, (2, 2)]):
+        for p, g in zip(params, grads):
+            p.grad = torch.tensor(g)
+        optimizer.step()
+        reference.step(grads[:3])
+    split = optimizer._cache[0][1][0].workspace.generated
+    assert split is not None and split.small == [0, 1, 2] and not split.large
+    for p, want in zip(params, reference.params):
+        np.testing.assert_allclose(p.numpy(), want, rtol=1e-12, atol=1e-12)
 
 
 def test_a_schedule_of_the_learning_rate_compiles_no_new_graph() -> None:
@@ -248,3 +270,102 @@ def test_tensors_of_different_step_counts_take_their_own_bias_corrections(path: 
         results.append(params)
     for a, b in zip(*results):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def _eager_and_generated(make: object, steps: int = 4, **options: object) -> list[list[torch.Tensor]]:
+    """The parameters after ``steps`` steps with ``compiled=False`` and with ``compiled=True``."""
+    results = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        params, grads = make()  # type: ignore[operator]
+        optimizer = DAmsGrad(params, lr=1e-2, k_dof=1.0, compiled=compiled, foreach=True, **options)  # type: ignore[arg-type]
+        for _ in range(steps):
+            for p, g in zip(params, grads()):
+                p.grad = g
+            optimizer.step()
+        results.append([p.detach().clone() for p in params])
+    return results
+
+
+def test_tensors_the_kernel_cannot_take_keep_the_eager_step() -> None:
+    """A parameter with gaps in memory, a parameter listed twice, and hand-set gradients with gaps or
+    a zero stride: the kernel is built for contiguous tensors over their own memory, so these take
+    the eager step (or a contiguous copy of the gradient), with the eager numbers."""
+    base = torch.randn(4, 6, dtype=torch.float64)
+
+    def make() -> tuple[list[torch.Tensor], object]:
+        strided = torch.nn.Parameter(base.clone()[:, ::2])
+        dense = torch.nn.Parameter(torch.randn(5, dtype=torch.float64))
+        expanded = torch.nn.Parameter(torch.randn(2, 3, dtype=torch.float64))
+        return [strided, dense, expanded], lambda: [
+            torch.randn(4, 6, dtype=torch.float64)[:, ::2],
+            torch.randn(10, dtype=torch.float64)[::2],
+            torch.randn(1, 1, dtype=torch.float64).expand(2, 3),
+        ]
+
+    eager, generated = _eager_and_generated(make)
+    for a, b in zip(eager, generated):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+    def twice() -> tuple[list[torch.Tensor], object]:
+        shared = torch.nn.Parameter(torch.randn(3, dtype=torch.float64))
+        return [shared, shared], lambda: [torch.ones(3, dtype=torch.float64)] * 2
+
+    with pytest.warns(UserWarning, match="duplicate parameters"):
+        eager, generated = _eager_and_generated(twice)
+    assert torch.equal(eager[0], generated[0])
+
+
+def test_a_parameter_whose_data_changes_dtype_is_refused_as_on_the_eager_path() -> None:
+    """``module.double()`` replaces each parameter's ``.data``: its id stays, and the bucket is built anew
+    for the new dtype, whose state the eager step then refuses, with or without the generated step."""
+    errors = []
+    for compiled in (False, True):
+        param = torch.nn.Parameter(torch.randn(4))
+        optimizer = DAmsGrad([param], k_dof=1.0, compiled=compiled)
+        param.grad = torch.randn(4)
+        optimizer.step()
+        param.data = param.data.double()
+        param.grad = torch.randn(4, dtype=torch.float64)
+        with pytest.raises(RuntimeError) as error:
+            optimizer.step()
+        errors.append(type(error.value))
+    assert errors[0] is errors[1]
+
+
+def test_a_failed_build_in_a_later_group_leaves_the_earlier_groups_unstepped(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every group's generated step is built before any group steps."""
+    built: list[object] = []
+    real = compiled_step.generated_update
+
+    def second_fails(constants: compiled_step.Constants, tensors: list[list[torch.Tensor]]) -> object:
+        built.append(constants)
+        if len(built) == 2:
+            _failing_build()
+        return real(constants, tensors)
+
+    monkeypatch.setattr(compiled_step, "generated_update", second_fails)
+    first, second = torch.ones(3), torch.ones(2, 2)
+    optimizer = DAmsGrad([dict(params=[first]), dict(params=[second], eps=1e-6)], lr=0.1, k_dof=1.0, compiled=True)
+    first.grad, second.grad = torch.ones(3), torch.ones(2, 2)
+    with pytest.raises(RuntimeError, match="compiled=True"):
+        optimizer.step()
+    assert torch.equal(first, torch.ones(3)) and torch.equal(second, torch.ones(2, 2))
+    assert all(optimizer.state[p]["step"].item() == 0 for p in (first, second))
+
+
+def test_a_beta1_schedule_compiles_no_new_graph() -> None:
+    """torch's OneCycleLR with cycle_momentum sets ``betas`` every step: beta1 is an input of the kernel."""
+    params = [torch.randn(4, 3), torch.randn(3)]
+    optimizer = DAmsGrad(params, lr=1e-3, k_dof=1.0, compiled=True)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=1e-2, total_steps=10)
+    for p in params:
+        p.grad = torch.randn_like(p)
+    optimizer.step()
+    schedule.step()
+    built = len(compiled_step._COMPILED)
+    for _ in range(4):
+        optimizer.step()
+        schedule.step()
+    assert len(compiled_step._COMPILED) == built
+    assert optimizer.param_groups[0]["betas"][0] != 0.95  # the schedule moved it

@@ -625,9 +625,13 @@ def test_an_agent_with_compiled_true_takes_the_generated_step_and_resumes(tmp_pa
     loaded = SAC.load(tmp_path / "agent", env=model.get_env(), device="cpu")
     for name, opt in optimizers.items():
         assert_same_optimizer_state(opt, agent_optimizers(loaded)[name])
+    saved_steps = {name: [s["step"].item() for s in opt.state.values()] for name, opt in optimizers.items()}
     loaded.learn(32, reset_num_timesteps=False, callback=VmaxReplacementCallback(log_freq=16))
-    steps = {name: [s["step"].item() for s in opt.state.values()] for name, opt in optimizers.items()}
-    assert all(all(step > 0 for step in counts) for counts in steps.values())
+    for name, opt in agent_optimizers(loaded).items():
+        if name != ENTROPY:
+            assert [s["step"].item() for s in opt.state.values()] > saved_steps[name]
+            buckets = [bucket for _, cached in opt._cache.values() for bucket in cached]
+            assert buckets and all(bucket.workspace.generated is not None for bucket in buckets)
 
 
 def test_the_default_swap_after_load_resumes_the_saved_entropy_optimizer_as_trained(tmp_path: Path) -> None:
