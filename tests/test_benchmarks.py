@@ -136,12 +136,15 @@ def test_the_targets_give_a_verdict_for_each_size_and_name_the_fastest_td_path()
     step_time = benchmark_module("step_time")
     fused, default, td, compiled = step_time.FUSED_BASELINE, step_time.DEFAULT, step_time.TD_DEFAULT, step_time.TD_COMPILED
     paths = {label: 3.0 for label in step_time.TD_PATHS}
-    large = {**paths, fused: 1.0, step_time.FOREACH_BASELINE: 2.0, default: 1.04, td: 1.5, compiled: 1.4}
-    small = {**paths, fused: 1.0, step_time.FOREACH_BASELINE: 1.0, default: 1.06, td: 1.55, compiled: 1.7}
+    d_compiled = step_time.D_COMPILED
+    large = {**paths, fused: 1.0, step_time.FOREACH_BASELINE: 2.0, default: 1.04, d_compiled: 0.9, td: 1.5, compiled: 1.4}
+    small = {**paths, fused: 1.0, step_time.FOREACH_BASELINE: 1.0, default: 1.06, d_compiled: 1.07, td: 1.55, compiled: 1.7}
     results = {"mlp-10M": make_timings(step_time, "mlp-10M", large), "sb3-64x64": make_timings(step_time, "sb3-64x64", small)}
     lines = step_time.check_targets(results)
     assert f"PASS {default} <= 1.05x {fused} at mlp-10M: 1.040x" in "\n".join(lines)
     assert f"FAIL {default} <= 1.05x {fused} at sb3-64x64: 1.060x" in "\n".join(lines)
+    assert f"PASS {d_compiled} <= 1.05x {fused} at mlp-10M: 0.900x" in "\n".join(lines)
+    assert f"FAIL {d_compiled} <= 1.05x {fused} at sb3-64x64: 1.070x" in "\n".join(lines)
     assert f"FAIL {td} <= 1.45x {fused} at mlp-10M: 1.500x" in "\n".join(lines)
     assert f"PASS {compiled} <= 1.45x {fused} at mlp-10M: 1.400x" in "\n".join(lines)
     assert f"PASS {td} <= 1.60x {fused} at sb3-64x64: 1.550x" in "\n".join(lines)

@@ -351,9 +351,11 @@ class DAmsGrad(Optimizer):
         # and whether k_dof * numel fits the dtype is checked where they are built; the strides: a parameter
         # laid out anew (channels_last) needs its moments laid out as it is, for the fused kernel
         flags = (group["foreach"], group["fused"], group["compiled"], group["k_dof"])
-        # the dtypes and shapes: a parameter whose .data is replaced keeps its id (the generated step is built for them)
-        layouts = tuple(map(Tensor.stride, params)), tuple(map(_DTYPE_AND_SHAPE, params))
-        return (*flags, tuple(map(id, params)), *layouts)  # (maps: a few µs less a step)
+        key = (*flags, tuple(map(id, params)), tuple(map(Tensor.stride, params)))  # (maps: a few µs less a step)
+        if group["compiled"]:
+            # a parameter whose .data is replaced keeps its id, and the generated step is built for its dtype and shape
+            key += tuple(map(_DTYPE_AND_SHAPE, params))
+        return key
 
     def _cached_buckets(self, index: int, group: dict[str, Any], params: list[Tensor]) -> list[Bucket] | None:
         """The group's buckets of the previous step, if they still serve these parameters and state."""
@@ -470,10 +472,12 @@ class DAmsGrad(Optimizer):
         track = self.track_replacements and self._steps_taken % self.track_every == 0
         built = [(group, grads, self._buckets(index, group, params) if buckets is None else buckets)
                  for index, group, params, grads, buckets in stepped]  # fmt: skip
-        # every generated step first: a compile that fails stops the step before any group has stepped
-        for group, grads, buckets in built:
-            if group["compiled"] and found_inf is None:
-                self._prepare_generated(group, grads, buckets, track)
+        # every generated step first: a compile that fails stops the step before any bucket has stepped
+        # (a single bucket builds its own before it changes anything)
+        if found_inf is None and sum(len(buckets) for _, _, buckets in built) > 1:
+            for group, grads, buckets in built:
+                if group["compiled"]:
+                    self._prepare_generated(group, grads, buckets, track)
         for group, grads, buckets in built:
             self._step_group(group, grads, buckets, track, found_inf)
         # last: a step that raised before it changed anything (a compile that failed) is not counted
@@ -544,7 +548,8 @@ class DAmsGrad(Optimizer):
         found_inf: dict[torch.device, Tensor] | None,
     ) -> None:  # fmt: skip
         """Step a param group's buckets, each on its own path."""
-        hyperparameters = dict(self._hyperparameters(group), compiled=bool(group["compiled"]))
+        hyperparameters = self._hyperparameters(group)
+        hyperparameters["compiled"] = bool(group["compiled"])
         for bucket in buckets:
             if track and len(bucket.counters) != len(bucket.params):
                 bucket.counters = self._replacements.attach(bucket.params)

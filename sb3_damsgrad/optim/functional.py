@@ -364,7 +364,9 @@ def damsgrad(
     :param foreach: the multi-tensor path (``False``: the per-tensor loop); ``None`` with
         ``fused=None``: the fastest path that serves the parameters
     :param fused: torch's fused Adam kernel
-    :param compiled: reduce large CPU tensors' t-momentum distance in a loop ``torch.compile`` builds
+    :param compiled: on the foreach and fused paths, step CPU tensors in one kernel that ``torch.compile``
+        generates (:mod:`~sb3_damsgrad.optim.generated`), and reduce the t-momentum distance of the large
+        ones in a generated loop (see :class:`~sb3_damsgrad.DAmsGrad`)
     :param workspace: what a step over the same tensors of one device and dtype reuses
         (:func:`damsgrad_workspace`); ``None``: built for this step
     :param replacement_counters: per parameter, a 0-dim int64 tensor to which the number of

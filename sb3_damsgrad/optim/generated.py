@@ -115,24 +115,29 @@ def _inputs(
     return _Inputs(small, weights, copy_back, scalars, counters, split.part(state_steps) if in_kernel else [], steps)
 
 
-def _build(split: GeneratedSplit, inputs: _Inputs, *, beta2: float, beta3: float, eps: float, k_dof: float,
-           weight_decay: float) -> compiled_step.GeneratedStep:  # fmt: skip
-    """The split's compiled step for these inputs, built where it has none for them (it raises a
-    ``RuntimeError`` where the compile fails, before anything changes)."""
-    shapes = (inputs.scalars.dim(), bool(inputs.counters), bool(inputs.steps_in_kernel), torch.get_num_threads())
-    key = (beta2, beta3, eps, k_dof, weight_decay, shapes)
-    if split.update is None or split.key != key:
-        constants = compiled_step.Constants(
-            beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay,
-            counts=tuple(float(max(p.numel(), 1)) for p in inputs.lists[0]),
-            positions=None if not split.large else tuple(split.small), track=bool(inputs.counters),
-        )  # fmt: skip
-        tensors = [*inputs.lists, [inputs.weights], [inputs.scalars], inputs.counters, inputs.steps_in_kernel]
-        try:
-            split.update = compiled_step.generated_update(constants, tensors)
-        except Exception as error:  # inductor's failures (no compiler, a broken toolchain) share no type
-            raise compiled_step.compile_error(error) from error
-        split.key = key
+def _key(split: GeneratedSplit, state_steps: list[Tensor], track: bool, *, beta2: float, beta3: float, eps: float,
+         k_dof: float, weight_decay: float) -> tuple[object, ...]:  # fmt: skip
+    """What the split's compiled step must have been built for at this step (cheap: read at every step)."""
+    one_count = split.host_steps.count(split.host_steps[0]) == len(split.host_steps)
+    in_kernel = state_steps[0].dtype == torch.float32 and state_steps[0].is_cpu
+    return (beta2, beta3, eps, k_dof, weight_decay, one_count, track, in_kernel, torch.get_num_threads())
+
+
+def _build(split: GeneratedSplit, inputs: _Inputs, key: tuple[object, ...], *, beta2: float, beta3: float, eps: float,
+           k_dof: float, weight_decay: float) -> compiled_step.GeneratedStep:  # fmt: skip
+    """Build the split's compiled step for these inputs (it raises a ``RuntimeError`` where the compile
+    fails, before anything changes)."""
+    constants = compiled_step.Constants(
+        beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay,
+        counts=tuple(float(max(p.numel(), 1)) for p in inputs.lists[0]),
+        positions=None if not split.large else tuple(split.small), track=bool(inputs.counters),
+    )  # fmt: skip
+    tensors = [*inputs.lists, [inputs.weights], [inputs.scalars], inputs.counters, inputs.steps_in_kernel]
+    try:
+        split.update = compiled_step.generated_update(constants, tensors)
+    except Exception as error:  # inductor's failures (no compiler, a broken toolchain) share no type
+        raise compiled_step.compile_error(error) from error
+    split.key = key
     return split.update
 
 
@@ -149,10 +154,13 @@ def prepare(
     """
     lists = (params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs)
     split = _split_of(lists, state_steps, k_dof, workspace)
+    constants = dict(beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay)
     if split.small:
-        inputs = _inputs(split, lists, state_steps, t_weights, replacement_counters, workspace, lr=lr, beta1=beta1,
-                         beta2=beta2, k_dof=k_dof)  # fmt: skip
-        _build(split, inputs, beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay)
+        key = _key(split, state_steps, replacement_counters is not None, **constants)
+        if split.update is None or split.key != key:
+            inputs = _inputs(split, lists, state_steps, t_weights, replacement_counters, workspace, lr=lr, beta1=beta1,
+                             beta2=beta2, k_dof=k_dof)  # fmt: skip
+            _build(split, inputs, key, **constants)
 
 
 def generated_step(
@@ -181,7 +189,9 @@ def generated_step(
         return
     inputs = _inputs(split, lists, state_steps, t_weights, replacement_counters, workspace, lr=lr, beta1=beta1,
                      beta2=beta2, k_dof=k_dof)  # fmt: skip
-    update = _build(split, inputs, beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay)
+    constants = dict(beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay)
+    key = _key(split, state_steps, replacement_counters is not None, **constants)
+    update = split.update if split.update is not None and split.key == key else _build(split, inputs, key, **constants)
     weights, copy_back = inputs.weights, inputs.copy_back
     if split.large:
         others = [split.part(tensors, large=True) for tensors in lists]
