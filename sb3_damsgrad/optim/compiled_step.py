@@ -64,8 +64,11 @@ class Constants:
 
 
 def serves(params: Sequence[Tensor]) -> bool:
-    """Whether the generated step can take tensors of this bucket (one device and dtype): CPU tensors
-    of :data:`DTYPES`, with dynamo on and not being traced itself."""
+    """Whether the generated step can take tensors of this bucket: CPU tensors of :data:`DTYPES`, with
+    dynamo on and not being traced itself.
+
+    :param params: the bucket's parameters (one device and dtype)
+    """
     first = params[0]
     if first.device.type != "cpu" or first.dtype not in DTYPES or torch._dynamo.config.disable:
         return False
@@ -176,6 +179,7 @@ class GeneratedStep:
         self, params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
         max_exp_avg_sqs: list[Tensor], weights: Tensor, scalars: Tensor, counters: list[Tensor], steps: list[Tensor],
     ) -> None:  # fmt: skip
+        """One step, in place, over tensors of the layouts it was built for (see :func:`generated_update`)."""
         flat = [*params, *grads, *exp_avgs, *exp_avg_sqs, *max_exp_avg_sqs, weights, scalars, *counters, *steps]
         self._compiled(*[flat[i] for i in self._order])
 
