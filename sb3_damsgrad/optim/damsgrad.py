@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import operator
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any, cast
 
 import torch
@@ -527,16 +527,19 @@ class DAmsGrad(Optimizer):
             k_dof=group["k_dof"],
         )
 
+    def _with_grads(self, grads: list[Tensor], buckets: list[Bucket], track: bool) -> Iterator[tuple[Bucket, list[Tensor]]]:
+        """Each bucket with its gradients, its replacement counters attached where this step counts them."""
+        for bucket in buckets:
+            if track and len(bucket.counters) != len(bucket.params):
+                bucket.counters = self._replacements.attach(bucket.params)
+            yield bucket, grads if len(buckets) == 1 else [grads[i] for i in bucket.indices]
+
     def _prepare_generated(self, group: dict[str, Any], grads: list[Tensor], buckets: list[Bucket], track: bool) -> None:
         """Build the generated steps (``compiled=True``) of a group's buckets, changing nothing."""
         hyperparameters = self._hyperparameters(group)
-        for bucket in buckets:
-            if bucket.path == "single_tensor":
-                continue
-            if track and len(bucket.counters) != len(bucket.params):
-                bucket.counters = self._replacements.attach(bucket.params)
-            bucket_grads = grads if len(buckets) == 1 else [grads[i] for i in bucket.indices]
-            if generated.takes_generated(bucket.params, group["k_dof"], True, None, bucket.workspace):
+        for bucket, bucket_grads in self._with_grads(grads, buckets, track):
+            taken = generated.takes_generated(bucket.params, group["k_dof"], True, None, bucket.workspace)
+            if bucket.path != "single_tensor" and taken:
                 generated.prepare(
                     bucket.params, bucket_grads, bucket.exp_avgs, bucket.exp_avg_sqs, bucket.max_exp_avg_sqs,
                     bucket.state_steps, bucket.t_weights, **hyperparameters, workspace=bucket.workspace,
@@ -550,10 +553,7 @@ class DAmsGrad(Optimizer):
         """Step a param group's buckets, each on its own path."""
         hyperparameters = self._hyperparameters(group)
         hyperparameters["compiled"] = bool(group["compiled"])
-        for bucket in buckets:
-            if track and len(bucket.counters) != len(bucket.params):
-                bucket.counters = self._replacements.attach(bucket.params)
-            bucket_grads = grads if len(buckets) == 1 else [grads[i] for i in bucket.indices]
+        for bucket, bucket_grads in self._with_grads(grads, buckets, track):
             IMPLEMENTATIONS[bucket.path](
                 bucket.params, bucket_grads, bucket.exp_avgs, bucket.exp_avg_sqs, bucket.max_exp_avg_sqs,
                 bucket.state_steps, bucket.t_weights, **hyperparameters, workspace=bucket.workspace,

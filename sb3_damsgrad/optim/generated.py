@@ -141,6 +141,15 @@ def _build(split: GeneratedSplit, inputs: _Inputs, key: tuple[object, ...], *, b
     return split.update
 
 
+def _built(split: GeneratedSplit, state_steps: list[Tensor], replacement_counters: list[Tensor] | None,
+           constants: dict[str, float], inputs: Callable[[], _Inputs]) -> compiled_step.GeneratedStep:  # fmt: skip
+    """The split's compiled step for this step's key, built from ``inputs()`` where it has none for it."""
+    key = _key(split, state_steps, replacement_counters is not None, **constants)
+    if split.update is not None and split.key == key:
+        return split.update
+    return _build(split, inputs(), key, **constants)
+
+
 def prepare(
     params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
     max_exp_avg_sqs: list[Tensor], state_steps: list[Tensor], t_weights: list[Tensor], *, workspace: Workspace,
@@ -154,13 +163,11 @@ def prepare(
     """
     lists = (params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs)
     split = _split_of(lists, state_steps, k_dof, workspace)
-    constants = dict(beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay)
     if split.small:
-        key = _key(split, state_steps, replacement_counters is not None, **constants)
-        if split.update is None or split.key != key:
-            inputs = _inputs(split, lists, state_steps, t_weights, replacement_counters, workspace, lr=lr, beta1=beta1,
-                             beta2=beta2, k_dof=k_dof)  # fmt: skip
-            _build(split, inputs, key, **constants)
+        constants = dict(beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay)
+        _built(split, state_steps, replacement_counters, constants, lambda: _inputs(
+            split, lists, state_steps, t_weights, replacement_counters, workspace, lr=lr, beta1=beta1, beta2=beta2,
+            k_dof=k_dof))  # fmt: skip
 
 
 def generated_step(
@@ -190,8 +197,7 @@ def generated_step(
     inputs = _inputs(split, lists, state_steps, t_weights, replacement_counters, workspace, lr=lr, beta1=beta1,
                      beta2=beta2, k_dof=k_dof)  # fmt: skip
     constants = dict(beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay)
-    key = _key(split, state_steps, replacement_counters is not None, **constants)
-    update = split.update if split.update is not None and split.key == key else _build(split, inputs, key, **constants)
+    update = _built(split, state_steps, replacement_counters, constants, lambda: inputs)
     weights, copy_back = inputs.weights, inputs.copy_back
     if split.large:
         others = [split.part(tensors, large=True) for tensors in lists]
