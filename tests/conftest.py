@@ -38,10 +38,12 @@ def _seed() -> None:
 def chunking(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
     """``chunked``: tensors above 2 elements take the scratch-buffer reduction of the t-momentum,
     those above 4 also its chunks and the fused path's per-tensor kernel calls (the code of large
-    CPU tensors). ``compiled``: the same, with DAmsGrad's ``compiled`` on by default, so that the
-    tensors above 4 elements take the reduction inductor compiles instead of the chunks, and those
-    of up to 2 elements td-AmsGrad's generated step. ``generated``: ``compiled`` on with the
-    package's own sizes, where every tensor of these tests takes the generated step."""
+    CPU tensors). ``compiled``: the same, with DAmsGrad's ``compiled`` on by default and no generated
+    step for td-AmsGrad's tensors above 2 elements, so that those above 4 take the reduction inductor
+    compiles instead of the chunks (as the tensors that neither generated step takes do), and those of
+    up to 2 elements the small tensors' generated step. ``generated``: ``compiled`` on, with
+    td-AmsGrad's tensors of up to 2 elements in the small tensors' generated step and the larger ones
+    in the large tensors' step (d-AmsGrad's all in one)."""
     from sb3_damsgrad import DAmsGrad
     from sb3_damsgrad.optim import compiled_step, t_momentum
 
@@ -50,10 +52,12 @@ def chunking(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) ->
         monkeypatch.setattr(t_momentum, "_BATCHED", 2)
     if request.param in ("compiled", "generated"):
         monkeypatch.setitem(DAmsGrad.__init__.__kwdefaults__, "compiled", True)
+    if request.param in ("compiled", "generated"):
+        monkeypatch.setattr(compiled_step, "MAX_NUMEL", 2)
     if request.param == "compiled":
         # rows of 2 elements: a tensor of 5 takes two rows through the compiled loop and its last element through torch's ops
         monkeypatch.setattr(t_momentum, "_ROW", 2)
-        monkeypatch.setattr(compiled_step, "MAX_NUMEL", 2)
+        monkeypatch.setattr(compiled_step, "LARGE_STEP", False)
     return request.param
 
 

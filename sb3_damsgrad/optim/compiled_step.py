@@ -3,9 +3,10 @@
 At SB3's sizes (tensors of a few thousand elements) the eager td-AmsGrad step is some thirty torch ops
 of a few µs each, whatever the tensors' size. With ``compiled=True`` the CPU tensors of one dtype take
 one function that ``torch.compile`` turns into one C++ kernel: per tensor, t-Adam's distance
-``sum((g - m)^2 / (v + eps))`` (in float64) and its weights' scalar algebra (for a finite ``k_dof``,
-over tensors of up to :data:`MAX_NUMEL` elements), then the update of ``m``, ``v``, ``v_max`` and the
-parameter in one pass, with the ``beta3`` decay inside it.
+``sum((g - m)^2 / (v + eps))`` (in float64) and its weights' scalar algebra (for a finite ``k_dof``),
+then the update of ``m``, ``v``, ``v_max`` and the parameter in one pass, with the ``beta3`` decay
+inside it. With a finite ``k_dof``, the tensors above :data:`MAX_NUMEL` elements take a function of
+their own, compiled with other options (``Constants.large``).
 
 Each set of hyperparameters and tensor layouts gets its own copy of the function, with its own code
 object: dynamo counts recompiles per code object (8 by default, then runs the function eagerly, with
@@ -28,14 +29,21 @@ from torch import Tensor
 
 __all__ = ["MAX_NUMEL", "Constants", "GeneratedStep", "compile_error", "generated_update", "serves"]
 
-#: the tensors the generated step takes with a finite k_dof: up to this many elements (larger ones keep
-#: their path, where a loop per tensor reads g, m and v twice)
+#: with a finite k_dof, the generated step of the small tensors takes those of up to this many elements;
+#: the larger ones take a generated step of their own (see _LARGE_OPTIONS)
 MAX_NUMEL = 1 << 16
+#: whether those larger tensors take that step of their own; ``False``: their path, with the reduction
+#: as a generated loop (the path of the tensors neither step takes, which the tests reach this way too)
+LARGE_STEP = True
 #: the dtypes it takes (half precision keeps the eager path, whose t-momentum accumulates in float32)
 DTYPES = (torch.float32, torch.float64)
 #: inductor's options for it: no size asserts (one per tensor: about a third of a 64x64 step), and
 #: small intermediates (each tensor's weight) computed once into a buffer, not again per element
 _INDUCTOR_OPTIONS = {"size_asserts": False, "realize_reads_threshold": 1}
+#: inductor's options for the large tensors' step: there that buffer makes inductor write ``v`` and ``v_max``
+#: through temporaries (about twice the step's memory traffic), and a factor computed again per vector costs
+#: nothing beside a long loop
+_LARGE_OPTIONS = {"size_asserts": False}
 
 
 @dataclass(frozen=True)
@@ -51,6 +59,7 @@ class Constants:
     :param counts: each tensor's number of elements, an empty tensor counted as 1
     :param positions: the tensors' rows in the weights' vector (``None``: all of its rows, in order)
     :param track: whether the step adds each tensor's number of replaced ``v_max`` to a counter
+    :param large: whether it steps the tensors above :data:`MAX_NUMEL` elements (compiled with :data:`_LARGE_OPTIONS`)
     """
 
     beta2: float
@@ -61,6 +70,7 @@ class Constants:
     counts: tuple[float, ...]
     positions: tuple[int, ...] | None
     track: bool
+    large: bool = False
 
 
 def serves(params: Sequence[Tensor]) -> bool:
@@ -142,9 +152,10 @@ class GeneratedStep:
     it compiles, ``(params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, weights, scalars, counters, steps)``.
 
     It is compiled once, on copies of the tensors it is built for, so that a build that fails (no C++
-    compiler) changes none of them. Its calls then go to inductor's compiled function directly, past
-    dynamo's guards (about 60 µs for SB3's 13 tensors, more than inductor's kernel takes): the
-    caller passes tensors of the layouts it was built for, which :func:`generated_update` keys it on.
+    compiler) changes none of them (the copies take, while it builds, five times the tensors' memory).
+    Its calls then go to inductor's compiled function directly, past dynamo's guards (about 60 µs for
+    SB3's 13 tensors, more than inductor's kernel takes): the caller passes tensors of the layouts it
+    was built for, which :func:`generated_update` keys it on.
 
     :param constants: what the step is specialized on
     :param tensors: the five lists, then the weights' vector, the scalars, the counters and the steps (as in a call)
@@ -155,15 +166,17 @@ class GeneratedStep:
         code = function.__code__.replace(co_name=f"generated_update_{next(_COPIES)}")
         copy = types.FunctionType(code, function.__globals__, code.co_name, None, function.__closure__)
         captured: list[tuple[Callable[..., object], list[int]]] = []
+        options = _LARGE_OPTIONS if constants.large else _INDUCTOR_OPTIONS
 
         def backend(graph: torch.fx.GraphModule, example_inputs: list[Tensor]) -> Callable[..., object]:
             from torch._inductor.compile_fx import compile_fx
 
-            compiled = cast(Callable[..., object], compile_fx(graph, example_inputs, config_patches=_INDUCTOR_OPTIONS))
+            compiled = cast(Callable[..., object], compile_fx(graph, example_inputs, config_patches=options))
             captured.append((compiled, [id(t) for t in example_inputs]))
             return compiled
 
         with torch.no_grad():
+            # (the gradients too, which it only reads: copies alias nothing, as gradients views of one buffer would)
             copies = [[t.detach().clone(memory_format=torch.preserve_format) for t in group] for group in tensors]
             step = torch.compile(copy, backend=backend, fullgraph=True, dynamic=False)
             step(*copies[:5], copies[5][0], copies[6][0], copies[7], copies[8])

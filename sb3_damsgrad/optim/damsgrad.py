@@ -103,11 +103,14 @@ class DAmsGrad(Optimizer):
         the whole td-AmsGrad step (the t-momentum's reduction, its weights, ``m``, ``v``, ``v_max``
         and the parameter) of the tensors of up to 65,536 elements, where the eager step is some
         thirty torch ops: the fastest td-AmsGrad at SB3's sizes. Larger tensors of a finite
-        ``k_dof`` keep their path, with their reduction ``sum((g - m)^2 / (v + eps))`` in one
-        generated loop instead of four torch ops per chunk; both sum in float64. The first step
-        compiles (seconds to tens of seconds per param group and dtype; inductor caches it on disk)
-        and needs what inductor needs, a C++ compiler: where it fails, that step raises a
-        ``RuntimeError`` before changing anything. Half precision, and steps with
+        ``k_dof`` take a generated step of their own, a reduction pass over ``g``, ``m`` and ``v``
+        then the update pass; both sum the reduction in float64. Those neither takes (laid out
+        otherwise than contiguous, with moments laid out unlike them, or listed twice) keep their
+        path, with the reduction in one generated loop. The first step compiles (seconds to tens
+        of seconds per param group and dtype, for each of the two steps; inductor caches it on
+        disk), on copies of the tensors (briefly five times their memory), and needs what
+        inductor needs, a C++ compiler: where it fails, that step raises a ``RuntimeError``
+        before changing anything. Half precision, and steps with
         ``nonfinite="skip"`` on an accelerator, keep the eager path. Off by default, as torch's
         optimizers never compile unasked
     :param track_replacements: count how often ``v_max`` is replaced by ``v_t``, for
@@ -300,6 +303,7 @@ class DAmsGrad(Optimizer):
             for kind in self._by_kind(params).values():
                 kind_params = [params[i] for i in kind]
                 if self._path(group, kind_params) != "single_tensor":
+                    # (also where the generated steps take them all: which they leave is known only as they split)
                     dtypes |= t_momentum.compiles_for(kind_params)
             for dtype in dtypes:
                 t_momentum.check_compiles(dtype, group["eps"])
@@ -538,12 +542,12 @@ class DAmsGrad(Optimizer):
         """Build the generated steps (``compiled=True``) of a group's buckets, changing nothing."""
         hyperparameters = self._hyperparameters(group)
         for bucket, bucket_grads in self._with_grads(grads, buckets, track):
-            taken = generated.takes_generated(bucket.params, group["k_dof"], True, None, bucket.workspace)
+            taken = generated.takes_generated(bucket.params, True, None, bucket.workspace)
             if bucket.path != "single_tensor" and taken:
                 generated.prepare(
                     bucket.params, bucket_grads, bucket.exp_avgs, bucket.exp_avg_sqs, bucket.max_exp_avg_sqs,
                     bucket.state_steps, bucket.t_weights, **hyperparameters, workspace=bucket.workspace,
-                    replacement_counters=bucket.counters if track else None,
+                    replacement_counters=bucket.counters if track else None, fused=bucket.path == "fused",
                 )  # fmt: skip
 
     def _step_group(

@@ -198,7 +198,7 @@ def _multi_tensor_damsgrad(
         return
     # a compiled step hands a tensor lr over as it is (this function runs untraced)
     lr = lr.item() if isinstance(lr, Tensor) else lr
-    if takes_generated(params, k_dof, compiled, found_inf, workspace):
+    if takes_generated(params, compiled, found_inf, workspace):
         generated_step(
             _multi_tensor_damsgrad, params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, state_steps, t_weights,
             lr=lr, beta1=beta1, beta2=beta2, beta3=beta3, eps=eps, weight_decay=weight_decay, k_dof=k_dof,
@@ -259,7 +259,7 @@ def _fused_damsgrad(
     found_inf: Tensor | None = None,
 ) -> None:  # fmt: skip
     lr = lr.item() if isinstance(lr, Tensor) else lr
-    if takes_generated(params, k_dof, compiled, found_inf, workspace):
+    if takes_generated(params, compiled, found_inf, workspace):
         generated_step(
             _fused_damsgrad, params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, state_steps, t_weights,
             lr=lr, beta1=beta1, beta2=beta2, beta3=beta3, eps=eps, weight_decay=weight_decay, k_dof=k_dof,
@@ -364,9 +364,9 @@ def damsgrad(
     :param foreach: the multi-tensor path (``False``: the per-tensor loop); ``None`` with
         ``fused=None``: the fastest path that serves the parameters
     :param fused: torch's fused Adam kernel
-    :param compiled: on the foreach and fused paths, step CPU tensors in one kernel that ``torch.compile``
+    :param compiled: on the foreach and fused paths, step CPU tensors in kernels that ``torch.compile``
         generates (:mod:`~sb3_damsgrad.optim.generated`), and reduce the t-momentum distance of the large
-        ones in a generated loop (see :class:`~sb3_damsgrad.DAmsGrad`)
+        ones that those leave in a generated loop (see :class:`~sb3_damsgrad.DAmsGrad`)
     :param workspace: what a step over the same tensors of one device and dtype reuses
         (:func:`damsgrad_workspace`); ``None``: built for this step
     :param replacement_counters: per parameter, a 0-dim int64 tensor to which the number of

@@ -26,13 +26,10 @@ __all__ = ["generated_step", "prepare", "takes_generated"]
 _StepFunction = Callable[..., None]
 
 
-def takes_generated(
-    params: list[Tensor], k_dof: float, compiled: bool, found_inf: Tensor | None, workspace: Workspace | None
-) -> bool:
+def takes_generated(params: list[Tensor], compiled: bool, found_inf: Tensor | None, workspace: Workspace | None) -> bool:
     """Whether a foreach or fused step of these tensors (one device and dtype) goes through the generated step.
 
     :param params: the parameters
-    :param k_dof: t-Adam's degrees of freedom
     :param compiled: the group's ``compiled``
     :param found_inf: the step's ``found_inf`` (a step it may skip keeps the eager path)
     :param workspace: the tensors' workspace, whose split decides once made
@@ -42,26 +39,32 @@ def takes_generated(
     split = None if workspace is None else workspace.generated
     if split is not None:
         return bool(split.small)
-    sizes = math.isinf(k_dof) or any(p.numel() <= compiled_step.MAX_NUMEL for p in params)
-    return sizes and compiled_step.serves(params)
+    return compiled_step.serves(params)
 
 
 def _split_of(
-    lists: tuple[list[Tensor], ...], state_steps: list[Tensor], k_dof: float, workspace: Workspace
+    lists: tuple[list[Tensor], ...], state_steps: list[Tensor], k_dof: float, workspace: Workspace, big: bool = False
 ) -> GeneratedSplit:
-    """The workspace's split, made at its first generated step (``lists``: params, grads, m, v, v_max)."""
+    """The workspace's split, made at its first generated step (``lists``: params, grads, m, v, v_max).
+
+    With a finite ``k_dof`` the tensors above :data:`~sb3_damsgrad.optim.compiled_step.MAX_NUMEL` elements
+    are left to a split of their own (``big``), made by :func:`_large_workspace`; a workspace of only
+    such tensors is split as theirs at once.
+    """
     if workspace.generated is not None:
         return workspace.generated
     params, _, exp_avgs, exp_avg_sqs, max_exp_avg_sqs = lists
-    # with k_dof = inf every size: the step is one pass, as the fused kernel's
-    limit = math.inf if math.isinf(k_dof) else compiled_step.MAX_NUMEL
 
-    def takes(i: int) -> bool:
+    def takes(i: int, limit: float) -> bool:
         own = (params[i], exp_avgs[i], exp_avg_sqs[i], max_exp_avg_sqs[i])
         alike = all(t.dtype == params[i].dtype and t.shape == params[i].shape for t in own)
         return params[i].numel() <= limit and alike and all(t.is_contiguous() for t in own)
 
-    small = [i for i in range(len(params)) if takes(i)]
+    # with k_dof = inf every size: the step is one pass, as the fused kernel's
+    limit = math.inf if math.isinf(k_dof) or big else compiled_step.MAX_NUMEL
+    small = [i for i in range(len(params)) if takes(i, limit)]
+    if not small and not big and limit < math.inf and compiled_step.LARGE_STEP:
+        big, small = True, [i for i in range(len(params)) if takes(i, math.inf)]
     # a parameter listed twice, or two over the same memory, would step once in the kernel: the eager path steps them
     pointers = [params[i].data_ptr() for i in small if params[i].numel()]
     if len(set(pointers)) < len(pointers):
@@ -69,12 +72,38 @@ def _split_of(
     large = [i for i in range(len(params)) if i not in set(small)]
     split = GeneratedSplit(
         small, large, host_steps=[float(_get_value(state_steps[i])) for i in small],
-        zero_dim=any(params[i].dim() == 0 for i in small),
+        zero_dim=any(params[i].dim() == 0 for i in small), big=big,
     )  # fmt: skip
     workspace.generated = split
     if small:
         workspace.host_steps = None  # the split keeps the step counts on the host now
     return split
+
+
+def _large_workspace(
+    split: GeneratedSplit, lists: list[list[Tensor]], state_steps: list[Tensor], k_dof: float, fused: bool
+) -> Workspace:
+    """The workspace of the split's large tensors (``lists``: theirs), made at their first step. With a
+    finite ``k_dof`` it splits them in turn (a ``big`` split, with ``compiled_step.LARGE_STEP``); what a big
+    split, or one with ``k_dof = inf``, leaves takes its path, never split again."""
+    if split.large_workspace is None:
+        workspace = damsgrad_workspace(lists[0], lists[2], lists[3], state_steps, k_dof=k_dof, fused=fused)
+        if split.big or math.isinf(k_dof) or not compiled_step.LARGE_STEP:
+            workspace.generated = GeneratedSplit([], list(range(len(lists[0]))), [])
+        else:
+            _split_of(tuple(lists), state_steps, k_dof, workspace, big=True)
+        split.large_workspace = workspace
+    return split.large_workspace
+
+
+def _large_part(
+    split: GeneratedSplit, lists: tuple[list[Tensor], ...], state_steps: list[Tensor], t_weights: list[Tensor],
+    replacement_counters: list[Tensor] | None,
+) -> tuple[list[list[Tensor]], list[Tensor], list[Tensor], list[Tensor] | None]:  # fmt: skip
+    """The split's large tensors of the five lists, their step counts, ``W`` and replacement counters."""
+    counters = None if replacement_counters is None else split.part(replacement_counters, large=True)
+    others = [split.part(tensors, large=True) for tensors in lists]
+    return others, split.part(state_steps, large=True), split.part(t_weights, large=True), counters
 
 
 class _Inputs(NamedTuple):
@@ -130,7 +159,7 @@ def _build(split: GeneratedSplit, inputs: _Inputs, key: tuple[object, ...], *, b
     constants = compiled_step.Constants(
         beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay,
         counts=tuple(float(max(p.numel(), 1)) for p in inputs.lists[0]),
-        positions=None if not split.large else tuple(split.small), track=bool(inputs.counters),
+        positions=None if not split.large else tuple(split.small), track=bool(inputs.counters), large=split.big,
     )  # fmt: skip
     tensors = [*inputs.lists, [inputs.weights], [inputs.scalars], inputs.counters, inputs.steps_in_kernel]
     try:
@@ -154,20 +183,31 @@ def prepare(
     params: list[Tensor], grads: list[Tensor], exp_avgs: list[Tensor], exp_avg_sqs: list[Tensor],
     max_exp_avg_sqs: list[Tensor], state_steps: list[Tensor], t_weights: list[Tensor], *, workspace: Workspace,
     replacement_counters: list[Tensor] | None, lr: float, beta1: float, beta2: float, beta3: float, eps: float,
-    weight_decay: float, k_dof: float,
+    weight_decay: float, k_dof: float, fused: bool,
 ) -> None:  # fmt: skip
-    """Split the workspace's tensors and build their generated step, changing none of them: a caller
-    stepping several buckets builds every one first, so that a compile that fails stops all before any steps.
+    """Split the workspace's tensors and build their generated steps (the large tensors' too), changing
+    none of them: a caller stepping several buckets builds every one first, so that a compile that fails
+    stops all before any steps.
 
-    The arguments are those of :func:`generated_step` (without ``run`` and ``fused``).
+    The arguments are those of :func:`generated_step` (without ``run``).
     """
     lists = (params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs)
     split = _split_of(lists, state_steps, k_dof, workspace)
-    if split.small:
-        constants = dict(beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay)
-        _built(split, state_steps, replacement_counters, constants, lambda: _inputs(
-            split, lists, state_steps, t_weights, replacement_counters, workspace, lr=lr, beta1=beta1, beta2=beta2,
-            k_dof=k_dof))  # fmt: skip
+    if not split.small:  # (every tensor on its path, as in generated_step)
+        return
+    constants = dict(beta2=beta2, beta3=beta3, eps=eps, k_dof=k_dof, weight_decay=weight_decay)
+    _built(split, state_steps, replacement_counters, constants, lambda: _inputs(
+        split, lists, state_steps, t_weights, replacement_counters, workspace, lr=lr, beta1=beta1, beta2=beta2,
+        k_dof=k_dof))  # fmt: skip
+    if split.large:  # (as generated_step steps them: their workspace splits them, or not)
+        others, large_steps, large_weights, counters = _large_part(split, lists, state_steps, t_weights, replacement_counters)
+        large_workspace = _large_workspace(split, others, large_steps, k_dof, fused)
+        if large_workspace.generated is not None and large_workspace.generated.small:
+            p, g, m, v, v_max = others
+            prepare(
+                p, g, m, v, v_max, large_steps, large_weights, workspace=large_workspace, replacement_counters=counters,
+                lr=lr, beta1=beta1, beta2=beta2, beta3=beta3, eps=eps, weight_decay=weight_decay, k_dof=k_dof, fused=fused,
+            )  # fmt: skip
 
 
 def generated_step(
@@ -200,14 +240,9 @@ def generated_step(
     update = _built(split, state_steps, replacement_counters, constants, lambda: inputs)
     weights, copy_back = inputs.weights, inputs.copy_back
     if split.large:
-        others = [split.part(tensors, large=True) for tensors in lists]
-        large_steps = split.part(state_steps, large=True)
-        if split.large_workspace is None:
-            split.large_workspace = damsgrad_workspace(others[0], others[2], others[3], large_steps, k_dof=k_dof, fused=fused)
-            split.large_workspace.generated = GeneratedSplit([], list(range(len(others[0]))), [])  # (never split again)
-        counters = None if replacement_counters is None else split.part(replacement_counters, large=True)
-        run(*others, large_steps, split.part(t_weights, large=True), **hyperparameters, compiled=True,
-            workspace=split.large_workspace, replacement_counters=counters)  # fmt: skip
+        others, large_steps, large_weights, counters = _large_part(split, lists, state_steps, t_weights, replacement_counters)
+        run(*others, large_steps, large_weights, **hyperparameters, compiled=True,
+            workspace=_large_workspace(split, others, large_steps, k_dof, fused), replacement_counters=counters)  # fmt: skip
         if copy_back:
             weights, _ = t_weights_of(t_weights, workspace)  # the large tensors' W moved
     p, g, m, v, v_max = inputs.lists

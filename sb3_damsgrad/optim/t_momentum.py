@@ -5,7 +5,8 @@
 more than torch's Adam does, and is where td-AmsGrad's extra time goes: small tensors are reduced
 together, large ones through reused scratch buffers (or, with ``compiled``, one loop inductor
 generates). :func:`distance_cache` builds what those reuse from step to step. With ``compiled``, the
-small CPU tensors take :mod:`~sb3_damsgrad.optim.compiled_step` instead, the reduction included.
+float32 and float64 CPU tensors take :mod:`~sb3_damsgrad.optim.compiled_step` instead, the reduction
+included, where they are laid out as it needs.
 """
 
 from __future__ import annotations

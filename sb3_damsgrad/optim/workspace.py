@@ -48,15 +48,19 @@ class GeneratedSplit:
     :param large: the positions of the others
     :param host_steps: the small tensors' step counts on the host (the generated step advances them)
     :param zero_dim: whether any small tensor is 0-dim
+    :param big: whether this splits the tensors above :data:`~sb3_damsgrad.optim.compiled_step.MAX_NUMEL`
+        elements (a finite ``k_dof``): their generated step is built for long loops, and the ones it
+        cannot take (its ``large``) take their path
     :param large_workspace: the large tensors' workspace (``None``: built at their first step)
     :param key: what ``update`` was built for (``None``: not built yet)
-    :param update: the compiled step of the small tensors
+    :param update: the compiled step of the tensors it takes (``small``)
     """
 
     small: list[int]
     large: list[int]
     host_steps: list[float]
     zero_dim: bool = False
+    big: bool = False
     large_workspace: Workspace | None = None
     key: tuple[object, ...] | None = None
     update: compiled_step.GeneratedStep | None = None

@@ -1,5 +1,5 @@
-"""td-AmsGrad's generated step (``compiled=True`` on small CPU tensors): the float64 reference, the
-split with large tensors, schedules that compile nothing new, and a failed build that changes nothing.
+"""The generated step (``compiled=True`` on CPU tensors): the float64 reference, the split of small and
+large tensors, schedules that compile nothing new, and a failed build that changes nothing.
 The matrix of robustness tests runs it too (the ``generated`` value of the ``chunking`` fixture)."""
 
 from __future__ import annotations
@@ -77,35 +77,63 @@ def _took_generated_step(optimizer: DAmsGrad) -> bool:
     return bool(buckets) and all(bucket.workspace.generated is not None for bucket in buckets)
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32], ids=str)
 @pytest.mark.parametrize("path", FAST_PATHS)
-def test_large_tensors_keep_their_path_beside_the_generated_step(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Tensors above the generated step's size take their own path (here the compiled reduction of
-    tensors above a chunk, and the chunks of the others), with the small ones' weights in the same vector."""
+def test_large_tensors_take_their_own_generated_step(path: str, dtype: torch.dtype, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With a finite k_dof, tensors above MAX_NUMEL take a second generated step, built with the large
+    tensors' options; one that it cannot take (column-major) keeps its path (here the reduction of
+    tensors above a chunk), with every W in the same vectors."""
     from sb3_damsgrad.optim import t_momentum
 
     monkeypatch.setattr(compiled_step, "MAX_NUMEL", 12)
     monkeypatch.setattr(t_momentum, "_CHUNK", 20)
-    monkeypatch.setattr(t_momentum, "_BATCHED", 2)
-    shapes = [(3,), (4, 4), (2,), (5, 5), (1,)]  # generated: 3, 2, 1; chunked: 16; compiled reduction: 25
+    shapes = [(3,), (4, 4), (2,), (5, 5), (1,), (6, 7)]  # small: 3, 2, 1; large: 16, 25; left to its path: 42
     kwargs = CASES["td-amsgrad"]
     init = [np.random.default_rng(i).normal(size=s) for i, s in enumerate(shapes)]
-    params = [torch.tensor(x) for x in init]
+    params = [torch.tensor(x).to(dtype) for x in init]
+    params[5] = params[5].t().contiguous().t()
     optimizer = DAmsGrad(params, **kwargs, compiled=True, track_replacements=True, **PATHS[path])  # type: ignore[arg-type]
-    reference = ReferenceDAmsGrad(init, **kwargs)
+    reference = ReferenceDAmsGrad([p.double().numpy() for p in params], **kwargs)
     rng = np.random.default_rng(3)
     for _ in range(10):
-        grads = [rng.normal(0.3, 2.0, size=s) for s in shapes]
+        grads = [torch.tensor(rng.normal(0.3, 2.0, size=s)).to(dtype) for s in shapes]
+        for p, g in zip(params, grads):
+            p.grad = g
+        optimizer.step()
+        reference.step([g.double().numpy() for g in grads])
+    split = optimizer._cache[0][1][0].workspace.generated
+    assert split is not None and split.small == [0, 2, 4] and split.large == [1, 3, 5] and not split.big
+    assert split.large_workspace is not None
+    large = split.large_workspace.generated
+    assert large is not None and large.big and large.small == [0, 1] and large.large == [2]
+    assert large.update is not None and split.update is not None and large.update is not split.update
+    tolerance = 1e-12 if dtype == torch.float64 else 2e-5
+    for p, want, w in zip(params, reference.params, reference.W):
+        np.testing.assert_allclose(p.double().numpy(), want, rtol=tolerance, atol=tolerance)
+        assert optimizer.state[p]["t_weight"].item() == pytest.approx(w, rel=1e-12 if dtype == torch.float64 else 1e-5)
+        assert optimizer.state[p]["step"].item() == 10
+    if dtype == torch.float64:
+        assert optimizer.replacement_rate() == pytest.approx(reference.replacement_rate(), abs=1e-12)
+
+
+@pytest.mark.parametrize("path", FAST_PATHS)
+def test_a_bucket_of_only_large_tensors_takes_their_generated_step(path: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(compiled_step, "MAX_NUMEL", 4)
+    shapes = [(3, 4), (9,)]
+    kwargs = CASES["beta1-zero"]
+    init = [np.random.default_rng(i).normal(size=s) for i, s in enumerate(shapes)]
+    params = [torch.tensor(x) for x in init]
+    optimizer = DAmsGrad(params, **kwargs, compiled=True, **PATHS[path])  # type: ignore[arg-type]
+    reference = ReferenceDAmsGrad(init, **kwargs)
+    for grads in _gradients(8, [*shapes, (1,), (2, 2)]):  # (the 2x2 takes an outlier)
         for p, g in zip(params, grads):
             p.grad = torch.tensor(g)
         optimizer.step()
-        reference.step(grads)
+        reference.step(grads[:2])
     split = optimizer._cache[0][1][0].workspace.generated
-    assert split is not None and split.small == [0, 2, 4] and split.large == [1, 3]
-    for p, want, w in zip(params, reference.params, reference.W):
+    assert split is not None and split.big and split.small == [0, 1] and not split.large
+    for p, want in zip(params, reference.params):
         np.testing.assert_allclose(p.numpy(), want, rtol=1e-12, atol=1e-12)
-        assert optimizer.state[p]["t_weight"].item() == pytest.approx(w, rel=1e-12)
-        assert optimizer.state[p]["step"].item() == 10
-    assert optimizer.replacement_rate() == pytest.approx(reference.replacement_rate(), abs=1e-12)
 
 
 @pytest.mark.parametrize("path", FAST_PATHS)
@@ -178,6 +206,32 @@ def test_a_generated_step_that_cannot_be_built_changes_nothing(path: str, monkey
     assert all(torch.equal(p, torch.ones_like(p)) for p in params)
     assert all(optimizer.state[p]["step"].item() == 0 for p in params)
     assert all(not optimizer.state[p]["exp_avg"].any() for p in params)
+    assert optimizer._steps_taken == 0
+
+
+@pytest.mark.parametrize("several", [False, True], ids=["one-bucket", "two-buckets"])
+def test_a_large_tensors_step_that_cannot_be_built_changes_nothing(several: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The small tensors' step is built, the large ones' fails: nothing has stepped (in one bucket the
+    large tensors' step is built before the small one runs; over several, every build comes first)."""
+    real = compiled_step.generated_update
+
+    def large_fails(constants: compiled_step.Constants, tensors: list[list[torch.Tensor]]) -> object:
+        if constants.large:
+            _failing_build()
+        return real(constants, tensors)
+
+    monkeypatch.setattr(compiled_step, "MAX_NUMEL", 4)
+    monkeypatch.setattr(compiled_step, "generated_update", large_fails)
+    # (the other bucket first: it would step before the failing build, were that not built first)
+    params = [torch.ones(2, dtype=torch.float64)] if several else []
+    params += [torch.ones(3), torch.ones(2, 3)]
+    optimizer = DAmsGrad(params, lr=0.1, k_dof=1.0, compiled=True)
+    for p in params:
+        p.grad = torch.ones_like(p)
+    with pytest.raises(RuntimeError, match=r"^compiled=True: .*generated step.*C\+\+ compiler"):
+        optimizer.step()
+    assert all(torch.equal(p, torch.ones_like(p)) for p in params)
+    assert all(optimizer.state[p]["step"].item() == 0 and not optimizer.state[p]["exp_avg"].any() for p in params)
     assert optimizer._steps_taken == 0
 
 

@@ -1249,15 +1249,22 @@ def test_group_rates_leave_out_the_counts_of_a_removed_group() -> None:
     assert optimizer.group_replacement_rates() == [1.0]
 
 
-COMPILED_SHAPES = [(300, 250), (70_000,), (5, 3)]  # two tensors above a chunk (65,536), one batched
+COMPILED_SHAPES = [(300, 250), (350, 200), (5, 3)]  # two tensors above a chunk (65,536), one in the generated step
+
+
+def column_major(tensor: torch.Tensor) -> torch.Tensor:
+    """``tensor``'s values laid out column-major: dense (the fused path takes it) but not contiguous, so
+    that ``compiled=True``'s generated step leaves it to its path and the compiled reduction."""
+    return tensor.t().contiguous().t()
 
 
 @pytest.mark.parametrize("path", ["foreach", "fused"])
 def test_the_compiled_reduction_of_large_cpu_tensors_follows_the_reference(path: str, compiled_calls: list[int]) -> None:
-    """At the real chunk size: the large tensors go through inductor's loop (and only they), and the
-    run follows the float64 reference as the other paths do."""
+    """At the real chunk size: the large tensors that the generated step leaves go through inductor's
+    loop (and only they), and the run follows the float64 reference as the other paths do."""
     init = [np.random.default_rng(i).normal(size=s) for i, s in enumerate(COMPILED_SHAPES)]
     params = [torch.tensor(x, dtype=torch.float64) for x in init]
+    params[:2] = [column_major(p) for p in params[:2]]
     optimizer = DAmsGrad(params, lr=1e-2, betas=(0.8, 0.99), beta3=0.999, eps=1e-6, k_dof=1.0, compiled=True, **PATHS[path])
     reference = ReferenceDAmsGrad(init, 1e-2, (0.8, 0.99), 0.999, 1e-6, 0.0, 1.0)
     for grads in gradient_stream(COMPILED_SHAPES, 12, seed=2):
@@ -1292,12 +1299,12 @@ def test_a_compiler_that_fails_is_reported_before_anything_changes(monkeypatch: 
     from sb3_damsgrad.optim import t_momentum as optimizer_module
 
     monkeypatch.setattr(optimizer_module, "_compiled_distance", lambda: _failing_compiler)
-    small, large = torch.ones(3), torch.ones(70_000)
+    small, large = torch.ones(3), column_major(torch.ones(280, 250))
     optimizer = DAmsGrad([dict(params=[small]), dict(params=[large], k_dof=1.0, compiled=True)], lr=0.1)
-    small.grad, large.grad = torch.ones(3), torch.ones(70_000)
+    small.grad, large.grad = torch.ones(3), torch.ones(280, 250)
     with pytest.raises(RuntimeError, match=r"compiled=True: .*C\+\+ compiler"):
         optimizer.step()
-    assert not optimizer.state and torch.equal(small, torch.ones(3)) and torch.equal(large, torch.ones(70_000))
+    assert not optimizer.state and torch.equal(small, torch.ones(3)) and torch.equal(large, torch.ones(280, 250))
     # where it would not be used (no large CPU tensor, k_dof = inf, the loop path) nothing is compiled
     for kwargs in (dict(params=[small], k_dof=1.0), dict(params=[large]), dict(params=[large], k_dof=1.0, foreach=False)):
         DAmsGrad(**kwargs, compiled=True).step()  # type: ignore[arg-type]
@@ -1336,7 +1343,7 @@ def test_gradients_that_require_grad_compile_no_second_graph(monkeypatch: pytest
 
     torch._dynamo.reset()
     counters.clear()
-    params = [torch.randn(300, 250, requires_grad=True)]
+    params = [column_major(torch.randn(300, 250)).requires_grad_()]
     optimizer = DAmsGrad(params, k_dof=1.0, compiled=True)
     for create_graph in (False, True, True):
         # (autograd.grad: backward(create_graph=True) would warn of the cycle from a parameter to its grad)
@@ -1354,7 +1361,8 @@ def test_a_compiled_step_with_the_compiled_reduction_matches_the_eager_one(path:
     runs = []
     for wrap in (False, True):
         torch.manual_seed(0)
-        params = [torch.randn(shape, requires_grad=True) for shape in shapes]
+        params = [torch.randn(shape) for shape in shapes]
+        params = [column_major(params[0]).requires_grad_(), params[1].requires_grad_()]
         optimizer = DAmsGrad(params, lr=0.01, beta3=0.99, k_dof=1.0, compiled=True, **PATHS[path])
         step = torch.compile(optimizer.step, backend="eager") if wrap else optimizer.step
         for _ in range(3):
@@ -1373,7 +1381,7 @@ def test_a_compile_that_fails_after_the_first_step_changes_nothing(path: str, mo
     cached (and so not checked again): it runs before anything in the step changes."""
     from sb3_damsgrad.optim import t_momentum as optimizer_module
 
-    params = [torch.randn(300, 250), torch.randn(10)]
+    params = [column_major(torch.randn(300, 250)), torch.randn(10)]
     optimizer = DAmsGrad(params, k_dof=1.0, beta3=0.99, compiled=True, **PATHS[path])
     for p in params:
         p.grad = torch.randn_like(p)
@@ -1401,7 +1409,7 @@ def test_the_compile_check_follows_each_buckets_own_path(monkeypatch: pytest.Mon
 
     monkeypatch.setattr(optimizer_module, "_compiled_distance", lambda: _failing_compiler)
     small = torch.zeros(10, dtype=torch.float64).as_subclass(Subclass)
-    large = torch.ones(300, 250)
+    large = column_major(torch.ones(300, 250))
     optimizer = DAmsGrad([small, large], k_dof=1.0, compiled=True)
     small.grad = torch.ones(10, dtype=torch.float64).as_subclass(Subclass)
     large.grad = torch.ones(300, 250)
@@ -1419,7 +1427,7 @@ def test_with_dynamo_disabled_the_compiled_reduction_takes_the_chunks(monkeypatc
     runs = []
     for compiled in (False, True):
         torch.manual_seed(0)
-        params = [torch.randn(300, 250), torch.randn(10)]
+        params = [column_major(torch.randn(300, 250)), torch.randn(10)]
         optimizer = DAmsGrad(params, k_dof=1.0, compiled=compiled)
         for p in params:
             p.grad = torch.randn_like(p)

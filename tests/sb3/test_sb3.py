@@ -594,20 +594,33 @@ def test_the_swap_callback_warns_when_an_agent_has_nothing_it_swaps_by_default()
         make_model("ppo", optimizer_class=TdAmsGrad).learn(64, callback=SwapOptimizerCallback())
 
 
-def test_an_agent_with_the_compiled_reduction_saves_loads_and_keeps_it(tmp_path: Path, compiled_calls: list[int]) -> None:
+def _large_generated_numels(model: Any) -> list[int]:
+    """The sizes of the tensors that the policy optimizers' large-tensor generated steps took (``compiled=True``)."""
+    numels = []
+    for name, opt in agent_optimizers(model).items():
+        for _, cached in opt._cache.values() if name != ENTROPY else ():
+            for bucket in cached:
+                split = bucket.workspace.generated
+                large = None if split is None or split.large_workspace is None else split.large_workspace.generated
+                if large is not None and large.big and large.update is not None:
+                    numels += [p.numel() for p in large.part(split.part(bucket.params, large=True))]
+    return numels
+
+
+def test_an_agent_with_a_large_layer_takes_its_generated_step_and_keeps_it_when_loaded(tmp_path: Path) -> None:
     """``optimizer_kwargs=dict(compiled=True)`` reaches the policy's optimizers, whose 300x300 layer
-    (90,000 elements, above a chunk) takes the compiled reduction, and comes back with a loaded agent."""
+    (90,000 elements, above the small tensors' step) takes the large tensors' generated step, and comes back with
+    a loaded agent."""
     policy_kwargs = dict(net_arch=[300, 300], optimizer_class=TdAmsGrad, optimizer_kwargs=dict(compiled=True))
     model = SAC("MlpPolicy", "Pendulum-v1", seed=0, device="cpu", policy_kwargs=policy_kwargs, **OFF_POLICY)
     model.learn(48)
-    assert 90_000 in compiled_calls
+    assert 90_000 in _large_generated_numels(model)
     model.save(tmp_path / "agent")
     loaded = SAC.load(tmp_path / "agent", env=model.get_env(), device="cpu")
     policy_optimizers = {name: opt for name, opt in agent_optimizers(loaded).items() if name != ENTROPY}
     assert policy_optimizers and all(g["compiled"] for opt in policy_optimizers.values() for g in opt.param_groups)
-    compiled_calls.clear()
     loaded.learn(16, reset_num_timesteps=False)
-    assert 90_000 in compiled_calls
+    assert 90_000 in _large_generated_numels(loaded)
 
 
 def test_an_agent_with_compiled_true_takes_the_generated_step_and_resumes(tmp_path: Path) -> None:
