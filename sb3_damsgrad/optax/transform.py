@@ -179,34 +179,47 @@ def _lerp(start: jax.Array, end: jax.Array, weight: Any) -> jax.Array:
     return base + coefficient * (end - start)
 
 
+def _squared_distance(g: jax.Array, m: jax.Array, v: jax.Array, eps: Any, acc: Any) -> jax.Array:
+    """A leaf's ``sum((g - m)^2 / (v + eps))`` in its accumulation dtype ``acc``, with torch's single-tensor arithmetic."""
+    # m - g (squared, the same number as g - m), and eps through a barrier with g: XLA then shares neither
+    # g - m nor a broadcast eps with the update's loops or another leaf's reduction, where it would write
+    # them out to memory for the reduction (an extra pass over memory each)
+    diff = m.astype(acc) - g.astype(acc)
+    _, own_eps = jax.lax.optimization_barrier((g, jnp.asarray(eps).astype(acc)))
+    return jnp.sum(diff * diff / (v.astype(acc) + own_eps))
+
+
 def _t_weights(updates: Any, mu: Any, nu: Any, t_weight: Any, *, b1: Any, eps: Any, k_dof: Any) -> tuple[Any, Any]:
     """t-Adam's ``1 - beta_w`` (in each leaf's dtype) and new ``W`` of every leaf, from ``m`` and ``v`` of the
-    previous step, with torch's single-tensor arithmetic."""
+    previous step, with torch's single-tensor arithmetic.
 
-    def leaf(g: jax.Array, m: jax.Array, v: jax.Array, total: jax.Array) -> tuple[jax.Array, jax.Array]:
-        acc, dtype = total.dtype, m.dtype
-        d = max(g.size, 1)  # an empty leaf's weight counts as a 1-element leaf's: it stays finite
-        # m - g (squared, the same number as g - m), and eps through a barrier with g: XLA then shares neither
-        # g - m nor a broadcast eps with the update's loops or another leaf's reduction, where it would write
-        # them out to memory for the reduction (an extra pass over memory each)
-        diff = m.astype(acc) - g.astype(acc)
-        _, own_eps = jax.lax.optimization_barrier((g, jnp.asarray(eps).astype(acc)))
-        sq_dist = jnp.sum(diff * diff / (v.astype(acc) + own_eps))
+    Each leaf's distance is its own reduction; the weights' scalar algebra runs on the vector of every leaf's
+    distance (one vector per accumulation dtype): under XLA on the CPU each fused loop costs some µs however
+    small, and leaf by leaf that algebra took three loops per leaf.
+    """
+    g_leaves, treedef = jax.tree.flatten(updates)
+    m_leaves, v_leaves, totals = (jax.tree.leaves(tree) for tree in (mu, nu, t_weight))  # (the structure of updates)
+    weights: list[Any] = [None] * len(g_leaves)
+    new_totals: list[Any] = [None] * len(g_leaves)
+    groups: dict[Any, list[int]] = {}
+    for i, total in enumerate(totals):
+        groups.setdefault(jnp.dtype(total.dtype), []).append(i)
+    for acc, indices in groups.items():
+        sums = jnp.stack([_squared_distance(g_leaves[i], m_leaves[i], v_leaves[i], eps, acc) for i in indices])
+        d = [float(max(g_leaves[i].size, 1)) for i in indices]  # an empty leaf's weight counts as a 1-element leaf's
         numerator: Any
         offset: Any
-        if isinstance(k_dof, (int, float)):
-            numerator, offset = (k_dof + 1.0) * d, k_dof * d
+        if isinstance(k_dof, (int, float)):  # in double precision, then rounded to acc (as torch's numbers)
+            numerator, offset = jnp.asarray([(k_dof + 1.0) * n for n in d], acc), jnp.asarray([k_dof * n for n in d], acc)
         else:
-            k = jnp.asarray(k_dof).astype(acc)
-            numerator, offset = (k + 1) * d, k * d
-        w = jnp.reciprocal(offset + sq_dist) * numerator  # torch's number / tensor
-        new_total = total + w
-        return (w / new_total).astype(dtype), new_total * _cast(b1, acc)
-
-    pairs = jax.tree.map(leaf, updates, mu, nu, t_weight)
-    outer, inner = jax.tree.structure(updates), jax.tree.structure((0, 0))
-    weights, totals = jax.tree.transpose(outer, inner, pairs)
-    return weights, totals
+            k, counts = jnp.asarray(k_dof).astype(acc), jnp.asarray(d, acc)
+            numerator, offset = (k + 1) * counts, k * counts
+        w = jnp.reciprocal(offset + sums) * numerator  # torch's number / tensor
+        total = jnp.stack([totals[i] for i in indices]) + w
+        factor, carried = w / total, total * _cast(b1, acc)
+        for row, i in enumerate(indices):
+            weights[i], new_totals[i] = factor[row].astype(m_leaves[i].dtype), carried[row]
+    return jax.tree.unflatten(treedef, weights), jax.tree.unflatten(treedef, new_totals)
 
 
 def _first_momentum(updates: Any, state: ScaleByDAmsGradState, *, b1: Any, eps: Any, k_dof: Any) -> tuple[Any, Any]:
