@@ -73,7 +73,7 @@ D_COMPILED = f"{DEFAULT}, compiled=True"
 #: parameter sets at SB3's usual network sizes (the foreach target applies to them)
 SB3_SIZES = ("sb3-64x64", "sac-256x256", "paper-5x100")
 LARGE_SIZE = "mlp-10M"
-#: above this many parameters a set counts as large (fewer rounds and steps by default)
+#: above this many parameters a set counts as large (fewer steps per round by default)
 LARGE_NUMEL = 1_000_000
 #: the pseudo-contender of every round that times a large tensor's copy_ (the machine's bandwidth)
 COPY = "memory copy_"
@@ -258,9 +258,9 @@ def traffic_by_contender() -> dict[str, Traffic]:
         f"{DEFAULT}, track_replacements=True": _plus(d_fused, REPLACEMENTS),
         TD_DEFAULT: td_fused,
         f"{TD_DEFAULT}, track_replacements=True": _plus(td_fused, REPLACEMENTS),
-        # the generated step: one pass (d-AmsGrad), or the reduction and one pass over tensors of up to a chunk
+        # the generated steps: one pass (d-AmsGrad), or the reduction and one pass (td-AmsGrad)
         D_COMPILED: Traffic(KERNEL),
-        TD_COMPILED: Traffic(REDUCTION + BETA3_PASS + KERNEL, small_floats=-BETA3_PASS),
+        TD_COMPILED: Traffic(REDUCTION + KERNEL),
         "DAmsGrad single_tensor": d_foreach,
         "DAmsGrad foreach": d_foreach,
         "DAmsGrad fused": d_fused,
@@ -628,7 +628,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     sets = list(param_sets())
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument("--sizes", nargs="+", choices=sets, default=sets, help="parameter sets to run (default: all)")
-    parser.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default: 25, or 9 above 1M parameters)")
+    parser.add_argument("--rounds", type=int, default=None, help="interleaved rounds (default: 25, above 1M parameters too)")
     parser.add_argument(
         "--steps", type=int, default=None, help="steps per contender per round (default: 100, or 3 above 1M parameters)"
     )
@@ -669,7 +669,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name in args.sizes:
         shapes = shapes_by_set[name]
         large = numel(shapes) > LARGE_NUMEL
-        rounds = args.rounds or (9 if large else 25)
+        rounds = args.rounds or 25
         steps = args.steps or (3 if large else 100)
         warmup = args.warmup if args.warmup is not None else (2 if large else 20)
         results[name] = benchmark_set(
