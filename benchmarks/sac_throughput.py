@@ -87,7 +87,7 @@ from rounds import CLOCKS, Throughput, benchmark, learn, shuffled_rounds
 from verdict import verdict
 
 from sb3_damsgrad import DAmsGrad, SwapOptimizerCallback, TdAmsGrad, VmaxReplacementCallback, agent_optimizers
-from sb3_damsgrad.optim import damsgrad as damsgrad_module
+from sb3_damsgrad.optim import functional as functional_module  # where the eager and fused paths count replacements
 
 ENV_ID = "InvertedPendulumBulletEnv-v0"
 BASELINE = "sb3-adam"
@@ -278,9 +278,8 @@ def instrument(model: SAC, callback: BaseCallback, clock: Clock) -> Callable[[],
     _set_attribute(model.env, "step", clock.wrap("env.step", model.env.step), undo)
     for name, opt in agent_optimizers(model).items():
         _set_attribute(opt, "step", clock.wrap(name, opt.step), undo)
-    if hasattr(damsgrad_module, "_count_replacements"):
-        counting = clock.wrap("count", damsgrad_module._count_replacements)
-        _set_attribute(damsgrad_module, "_count_replacements", counting, undo)
+    counting = clock.wrap("count", functional_module._count_replacements)
+    _set_attribute(functional_module, "_count_replacements", counting, undo)
     for method in ("update_locals", "on_step"):
         _set_attribute(callback, method, clock.wrap("callback.step", getattr(callback, method)), undo)
     for method in ("on_training_start", "on_training_end"):
