@@ -23,9 +23,9 @@ td-AmsGrad contenders keep at least 0.97x the fps of ``sbx-adam``.
 step, each waited for until its result is computed; the rates are then train calls per second.
 There ``td-amsgrad+callback`` counts its replacements as in ``learn``, and its callback does not act.
 
-    python benchmarks/sbx_throughput.py                                  # 9 rounds x 2000 steps
+    python benchmarks/sbx_throughput.py                                  # 40 rounds x 250 steps
     python benchmarks/sbx_throughput.py --rounds 3 --steps 300 --output /tmp/sbx_throughput.md
-    python benchmarks/sbx_throughput.py --part train --rounds 15 --steps 500
+    python benchmarks/sbx_throughput.py --part train --rounds 40 --steps 200
 """
 
 from __future__ import annotations
@@ -171,8 +171,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     :return: the parsed options
     """
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
-    parser.add_argument("--rounds", type=int, default=9, help="interleaved timed rounds (default: 9)")
-    parser.add_argument("--steps", type=int, default=2000, help="environment steps per contender per round (default: 2000)")
+    # many short rounds: the machine's speed drifts over seconds, and contenders measured close together in
+    # time share more of it, so the per-round ratios scatter less than over a few long rounds
+    parser.add_argument("--rounds", type=int, default=40, help="interleaved timed rounds (default: 40)")
+    parser.add_argument("--steps", type=int, default=250, help="environment steps per contender per round (default: 250)")
     parser.add_argument("--warmup", type=int, default=500, help="steps of each model's first, untimed learn (default: 500)")
     parser.add_argument("--learning-starts", type=int, default=100, help="random steps before training (default: 100)")
     parser.add_argument("--seed", type=int, default=0, help="seed of every agent, environment and round order")
