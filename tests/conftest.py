@@ -52,7 +52,6 @@ def chunking(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) ->
         monkeypatch.setattr(t_momentum, "_BATCHED", 2)
     if request.param in ("compiled", "generated"):
         monkeypatch.setitem(DAmsGrad.__init__.__kwdefaults__, "compiled", True)
-    if request.param in ("compiled", "generated"):
         monkeypatch.setattr(compiled_step, "MAX_NUMEL", 2)
     if request.param == "compiled":
         # rows of 2 elements: a tensor of 5 takes two rows through the compiled loop and its last element through torch's ops
