@@ -1,7 +1,7 @@
 """Read the ``v_max`` replacement counts that :func:`~sb3_damsgrad.optax.scale_by_damsgrad` keeps in its state.
 
-The counts live in the optimizer state (uint32 per leaf, wrapping around), so reading them is one
-device-to-host copy of a few scalars, outside the jitted step.
+The counts live in the optimizer state (one uint32 per leaf, wrapping around), so reading them is one
+device-to-host copy of a small vector, outside the jitted step.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def replacement_states(opt_state: Any) -> list[ScaleByDAmsGradState]:
 
     :param opt_state: an optax optimizer state
     """
-    return [node for node in damsgrad_states(opt_state) if jax.tree.leaves(node.replaced)]
+    return [node for node in damsgrad_states(opt_state) if isinstance(node.replaced, jax.Array)]
 
 
 def replacement_counts(opt_state: Any) -> list[ReplacementReading]:
@@ -56,7 +56,7 @@ def replacement_counts(opt_state: Any) -> list[ReplacementReading]:
     """
     readings = []
     for state in replacement_states(opt_state):
-        count, counted, replaced = jax.device_get((state.count, state.counted, jax.tree.leaves(state.replaced)))
+        count, counted, replaced = jax.device_get((state.count, state.counted, state.replaced))
         sizes = np.array([leaf.size for leaf in jax.tree.leaves(state.nu)], dtype=np.int64)
         readings.append(ReplacementReading(int(count), int(counted), np.asarray(replaced, dtype=np.uint32), sizes))
     return readings

@@ -42,11 +42,14 @@ class ScaleByDAmsGradState(NamedTuple):
     :param mu: first momentum ``m``, one array per leaf
     :param nu: second momentum ``v``, one array per leaf
     :param nu_max: the decaying maximum of the raw ``v``, one array per leaf
-    :param t_weight: t-Adam's accumulated weight ``W`` per leaf (a scalar; ``beta1 / (1 - beta1)`` and
-        unchanged with ``k_dof = inf``), in float32 for half-precision leaves
+    :param t_weight: t-Adam's accumulated weight ``W`` of every leaf, as one vector with an entry per leaf in
+        the order of ``jax.tree.leaves`` (``beta1 / (1 - beta1)`` and unchanged with ``k_dof = inf``); it is
+        in the widest accumulation dtype of the leaves (float32 for half precision), and each leaf's ``W`` is
+        computed in its own, which the wider dtype holds exactly
     :param replaced: per leaf, the elements whose ``v_max`` was replaced by ``v`` summed over the counted
-        steps, as uint32 that wraps around (read differences modulo 2**32; see
-        :func:`~sb3_damsgrad.optax.replacement_counts`); an empty tuple where nothing is counted
+        steps, as one uint32 vector in the order of ``jax.tree.leaves`` that wraps around (read differences
+        modulo 2**32; see :func:`~sb3_damsgrad.optax.replacement_counts`); an empty tuple where nothing is
+        counted
     :param counted: the steps counted so far (every ``track_every``-th step), int32
     """
 
@@ -155,13 +158,14 @@ def _count_replacements(
     state: ScaleByDAmsGradState, nu_max: Any, nu: Any, count: jax.Array, track: bool, every: Any
 ) -> tuple[Any, jax.Array]:
     """The replacement counters after this step: on every ``every``-th step (a ``lax.cond``, so the
-    other steps skip the pass over ``v`` and ``v_max``) each leaf adds its elements where ``v_max == v``."""
+    other steps skip the pass over ``v`` and ``v_max``) each leaf adds its elements where ``v_max == v``
+    to its entry of the counter vector."""
     if not track:
         return state.replaced, state.counted
 
     def counted(_: Any) -> tuple[Any, jax.Array]:
-        replaced = jax.tree.map(lambda n, vm, v: n + _count_equal(vm, v), state.replaced, nu_max, nu)
-        return replaced, state.counted + 1
+        counts = [_count_equal(vm, v) for vm, v in zip(jax.tree.leaves(nu_max), jax.tree.leaves(nu))]
+        return state.replaced + (jnp.stack(counts) if counts else 0), state.counted + 1
 
     if isinstance(every, int) and every == 1:
         return counted(None)
@@ -189,21 +193,23 @@ def _squared_distance(g: jax.Array, m: jax.Array, v: jax.Array, eps: Any, acc: A
     return jnp.sum(diff * diff / (v.astype(acc) + own_eps))
 
 
-def _t_weights(updates: Any, mu: Any, nu: Any, t_weight: Any, *, b1: Any, eps: Any, k_dof: Any) -> tuple[Any, Any]:
-    """t-Adam's ``1 - beta_w`` (in each leaf's dtype) and new ``W`` of every leaf, from ``m`` and ``v`` of the
-    previous step, with torch's single-tensor arithmetic.
+def _t_weights(updates: Any, mu: Any, nu: Any, t_weight: jax.Array, *, b1: Any, eps: Any, k_dof: Any) -> tuple[Any, Any]:
+    """t-Adam's ``1 - beta_w`` (in each leaf's dtype) of every leaf and the new vector of ``W``, from ``m`` and ``v``
+    of the previous step, with torch's single-tensor arithmetic.
 
     Each leaf's distance is its own reduction; the weights' scalar algebra runs on the vector of every leaf's
-    distance (one vector per accumulation dtype): under XLA on the CPU each fused loop costs some µs however
-    small, and leaf by leaf that algebra took three loops per leaf.
+    distance (one vector per accumulation dtype), and ``W`` stays one vector: under XLA on the CPU each fused
+    loop, and each array in and out of a jitted step, costs some µs however small, and leaf by leaf that
+    algebra took three loops and two arrays per leaf.
     """
     g_leaves, treedef = jax.tree.flatten(updates)
-    m_leaves, v_leaves, totals = (jax.tree.leaves(tree) for tree in (mu, nu, t_weight))  # (the structure of updates)
+    m_leaves, v_leaves = jax.tree.leaves(mu), jax.tree.leaves(nu)  # (the structure of updates)
     weights: list[Any] = [None] * len(g_leaves)
-    new_totals: list[Any] = [None] * len(g_leaves)
     groups: dict[Any, list[int]] = {}
-    for i, total in enumerate(totals):
-        groups.setdefault(jnp.dtype(total.dtype), []).append(i)
+    for i, g in enumerate(g_leaves):
+        groups.setdefault(jnp.dtype(_accumulation_dtype(g.dtype)), []).append(i)
+    whole = len(groups) == 1  # every leaf in one dtype: the vector needs no gather or scatter
+    new_totals = t_weight
     for acc, indices in groups.items():
         sums = jnp.stack([_squared_distance(g_leaves[i], m_leaves[i], v_leaves[i], eps, acc) for i in indices])
         d = [float(max(g_leaves[i].size, 1)) for i in indices]  # an empty leaf's weight counts as a 1-element leaf's
@@ -215,11 +221,12 @@ def _t_weights(updates: Any, mu: Any, nu: Any, t_weight: Any, *, b1: Any, eps: A
             k, counts = jnp.asarray(k_dof).astype(acc), jnp.asarray(d, acc)
             numerator, offset = (k + 1) * counts, k * counts
         w = jnp.reciprocal(offset + sums) * numerator  # torch's number / tensor
-        total = jnp.stack([totals[i] for i in indices]) + w
-        factor, carried = w / total, total * _cast(b1, acc)
+        total = (t_weight if whole else t_weight[np.asarray(indices)]).astype(acc) + w
+        factor, carried = w / total, (total * _cast(b1, acc)).astype(t_weight.dtype)
+        new_totals = carried if whole else new_totals.at[np.asarray(indices)].set(carried)
         for row, i in enumerate(indices):
-            weights[i], new_totals[i] = factor[row].astype(m_leaves[i].dtype), carried[row]
-    return jax.tree.unflatten(treedef, weights), jax.tree.unflatten(treedef, new_totals)
+            weights[i] = factor[row].astype(m_leaves[i].dtype)
+    return jax.tree.unflatten(treedef, weights), new_totals
 
 
 def _first_momentum(updates: Any, state: ScaleByDAmsGradState, *, b1: Any, eps: Any, k_dof: Any) -> tuple[Any, Any]:
@@ -244,12 +251,12 @@ def _first_momentum(updates: Any, state: ScaleByDAmsGradState, *, b1: Any, eps: 
     return jax.tree.map(lambda g, m, weight: _lerp(m, g, weight), updates, state.mu, weights), t_weight
 
 
-def _init_t_weight(params: Any, b1: Any, k_dof: Any) -> Any:
-    """``W_0 = beta1 / (1 - beta1)`` per leaf, after checking that ``k_dof * size`` fits the leaf's
-    accumulation dtype (t-Adam's weight would be NaN)."""
+def _init_t_weight(params: Any, b1: Any, k_dof: Any) -> jax.Array:
+    """``W_0 = beta1 / (1 - beta1)`` of every leaf as one vector in the leaves' widest accumulation dtype, after
+    checking that ``k_dof * size`` fits each leaf's accumulation dtype (t-Adam's weight would be NaN)."""
     number = concrete(k_dof)
-
-    def leaf(path: Any, p: jax.Array) -> jax.Array:
+    dtypes = []
+    for path, p in jax.tree_util.tree_flatten_with_path(params)[0]:
         if not jnp.issubdtype(p.dtype, jnp.floating):
             raise ValueError(f"scale_by_damsgrad needs floating point params: {jax.tree_util.keystr(path)} is {p.dtype}")
         acc = _accumulation_dtype(p.dtype)
@@ -259,10 +266,13 @@ def _init_t_weight(params: Any, b1: Any, k_dof: Any) -> Any:
                 f"Invalid k_dof={k_dof!r}: t-Adam's weight needs k_dof * size, which for the leaf "
                 f"{jax.tree_util.keystr(path)} of {p.size} elements exceeds {largest:.3g}, the largest {acc} number"
             )
-        initial = b1 / (1 - b1) if isinstance(b1, (int, float)) else jnp.asarray(b1) / (1 - jnp.asarray(b1))
-        return jnp.asarray(initial).astype(acc)
-
-    return jax.tree_util.tree_map_with_path(leaf, params)
+        dtypes.append(acc)
+    widest = jnp.result_type(*dtypes) if dtypes else jnp.float32
+    initial = b1 / (1 - b1) if isinstance(b1, (int, float)) else jnp.asarray(b1) / (1 - jnp.asarray(b1))
+    if not dtypes:
+        return jnp.zeros([0], widest)
+    # each leaf's W_0 rounded to its own dtype first, as its later values are
+    return jnp.stack([jnp.asarray(initial).astype(acc).astype(widest) for acc in dtypes])
 
 
 def scale_by_damsgrad(
@@ -315,7 +325,7 @@ def scale_by_damsgrad(
             nu=optax.tree.zeros_like(params),
             nu_max=optax.tree.zeros_like(params),
             t_weight=_init_t_weight(params, b1, k_dof),
-            replaced=jax.tree.map(lambda _: jnp.zeros([], jnp.uint32), params) if track_replacements else (),
+            replaced=jnp.zeros([len(jax.tree.leaves(params))], jnp.uint32) if track_replacements else (),
             counted=jnp.zeros([], jnp.int32),
         )
 

@@ -89,8 +89,33 @@ def test_matches_the_torch_optimizer_on_every_preset(name: str, precision: str) 
         assert int(inner.count) == 40
         for key, moments in (("exp_avg", inner.mu), ("exp_avg_sq", inner.nu), ("max_exp_avg_sq", inner.nu_max)):
             assert_close(moments, {k: optimizer.state[t][key].numpy() for k, t in tensors.items()}, rtol * 10)
-        t_weights = {k: np.asarray(v) for k, v in inner.t_weight.items()}
+        assert inner.t_weight.shape == (len(params),)  # one W per leaf, in the order of jax.tree.leaves
+        t_weights = jax.tree.unflatten(jax.tree.structure(params), [np.asarray(w) for w in inner.t_weight])
         assert_close(t_weights, {k: optimizer.state[t]["t_weight"].numpy() for k, t in tensors.items()}, rtol * 10)
+
+
+@pytest.mark.parametrize("name", ["td-amsgrad", "t-adam"])
+def test_leaves_of_mixed_dtypes_step_as_each_leaf_alone(name: str) -> None:
+    """t-Adam's weight runs per leaf: in a pytree of float64, float32 and bfloat16 leaves (one vector of W in
+    the widest accumulation dtype, float64) each leaf steps bit for bit as it steps alone, its W in its own
+    accumulation dtype (float32 for bfloat16)."""
+    dtypes = {"w": jnp.float64, "b": jnp.float32, "c": jnp.bfloat16, "s": jnp.float32}
+    with jax.enable_x64(True):
+        params, grads = gradient_sequence(12, np.dtype("float64"), seed=2)
+        cast = lambda tree: {k: jnp.asarray(tree[k], dtypes[k]) for k in dtypes}  # noqa: E731
+        params, grads = cast(params), [cast(g) for g in grads]
+        together, state = run_jax(jx.preset(name)(learning_rate=1e-2), params, grads)
+        inner = damsgrad_state(state)
+        assert inner.t_weight.dtype == jnp.float64 and inner.t_weight.shape == (len(dtypes),)
+        t_weights = jax.tree.unflatten(jax.tree.structure(params), list(inner.t_weight))
+        for key in dtypes:
+            alone_grads = [{key: g[key]} for g in grads]
+            alone, alone_state = run_jax(jx.preset(name)(learning_rate=1e-2), {key: params[key]}, alone_grads)
+            assert together[key].dtype == alone[key].dtype
+            np.testing.assert_array_equal(together[key], alone[key])
+            (alone_weight,) = damsgrad_state(alone_state).t_weight
+            assert alone_weight.dtype == (jnp.float64 if key == "w" else jnp.float32)
+            assert float(t_weights[key]) == float(alone_weight)
 
 
 @pytest.mark.parametrize("given", [False, True])
@@ -176,8 +201,9 @@ def test_replacement_counts_match_the_torch_optimizer() -> None:
             optimizer.step()
     counts = {id(c.param): c for c in optimizer.replacement_counts()}
     (reading,) = jx.replacement_counts(state)
-    leaves = jax.tree.leaves(damsgrad_state(state).replaced)
-    assert reading.count == 20 and reading.counted == 20 and len(leaves) == len(SHAPES)
+    replaced = damsgrad_state(state).replaced
+    assert reading.count == 20 and reading.counted == 20 and replaced.shape == (len(SHAPES),)
+    assert replaced.dtype == jnp.uint32 and reading.replaced.shape == (len(SHAPES),)
     for key, n in zip(sorted(SHAPES), reading.replaced):  # dict pytrees flatten in sorted key order
         assert int(n) == counts[id(tensors[key])].replaced, key
 
@@ -185,7 +211,8 @@ def test_replacement_counts_match_the_torch_optimizer() -> None:
 def test_scale_by_damsgrad_counts_only_when_asked() -> None:
     params = {"w": jnp.zeros(3)}
     assert jx.scale_by_damsgrad().init(params).replaced == ()
-    assert len(jax.tree.leaves(jx.scale_by_damsgrad(track_replacements=True).init(params).replaced)) == 1
+    counting = jx.scale_by_damsgrad(track_replacements=True).init({"w": jnp.zeros(3), "b": jnp.zeros(())})
+    assert counting.replaced.shape == (2,) and counting.replaced.dtype == jnp.uint32  # one counter per leaf
 
 
 def test_track_every_counts_only_those_steps() -> None:
