@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from collections.abc import Callable, Sequence
 from importlib.metadata import version
@@ -113,6 +114,49 @@ def train_calls(model: Any, callback: Any, steps: int) -> dict[str, float]:
         return steps
 
     return timed(work)
+
+
+def compiled_kernels(model: Any) -> dict[str, int]:
+    """What XLA compiled for one SAC training step of ``model`` (``gradient_steps=1``): its fused loops
+    and copies, each a kernel that runs on every step, and the arrays the step takes in.
+
+    One ``model.train`` call runs (a gradient step, as in the warm-up) to capture the jitted ``_train``'s
+    arguments, then ``_train`` is lowered with them and compiled.
+
+    :param model: an SBX SAC, trained past ``learning_starts``
+    :return: ``fusions``, ``copies`` and ``arrays`` (the entry computation's parameters)
+    """
+    jitted, captured = model._train, []
+
+    def capture(*args: Any, **kwargs: Any) -> Any:
+        captured.append((args, kwargs))
+        return jitted(*args, **kwargs)
+
+    model._train = capture  # an instance attribute, over the class's jitted classmethod
+    try:
+        model.train(gradient_steps=1, batch_size=model.batch_size)
+    finally:
+        del model._train
+    args, kwargs = captured[0]
+    text = jitted.lower(type(model), *args, **kwargs).compile().as_text()
+    entry = text[text.index("\nENTRY") :].split("\n}\n")[0]
+    count = lambda op: len(re.findall(rf"= \S+ {op}\(", text))  # noqa: E731
+    return {"fusions": count("fusion"), "copies": count("copy"), "arrays": len(re.findall(r"= \S+ parameter\(", entry))}
+
+
+def format_kernels(kernels: dict[str, dict[str, int]]) -> list[str]:
+    """A markdown table of :func:`compiled_kernels` by contender.
+
+    :param kernels: the counts by contender
+    :return: the table's lines, with a heading
+    """
+    lines = [
+        "### the compiled training step (one gradient step, XLA's optimized program)",
+        "",
+        "| contender | fused loops | copies | arrays in |",
+        "|---|---:|---:|---:|",
+    ]
+    return lines + [f"| {name} | {k['fusions']} | {k['copies']} | {k['arrays']} |" for name, k in kernels.items()]
 
 
 def format_table(results: Throughput, part: str) -> list[str]:
@@ -219,9 +263,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = benchmark(
         models, {name: callbacks(name) for name in names}, rounds=args.rounds, steps=args.steps, seed=args.seed, timed=timed
     )
+    kernels = format_kernels({name: compiled_kernels(model) for name, model in models.items()}) if args.part == "train" else []
     lines = [
         "",
         *format_table(results, args.part),
+        *(["", *kernels] if kernels else []),
         "",
         "### targets",
         "",

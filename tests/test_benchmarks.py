@@ -75,6 +75,14 @@ def test_sbx_throughput_reports_every_contender_and_the_target(tmp_path: Path) -
     assert "td-amsgrad+callback fps >= 0.97x sbx-adam, wall clock: " in printed
     printed = run_script("sbx_throughput.py", *args[:-2], "--part", "train", cwd=tmp_path)
     assert "train calls per second" in printed and "td-amsgrad train calls/s >= 0.97x sbx-adam, cpu clock: " in printed
+    kernels = {}  # the compiled step's table: contender -> (fused loops, copies, arrays in)
+    for line in printed.split("### the compiled training step")[1].splitlines():
+        cells = [cell.strip() for cell in line.strip("| ").split("|")]
+        if len(cells) == 4 and cells[1].isdigit():
+            kernels[cells[0]] = tuple(int(cell) for cell in cells[1:])
+    assert set(kernels) == {"sbx-adam", "td-amsgrad", "td-amsgrad+callback"}
+    # td-AmsGrad adds v_max and t-Adam's reductions (loops) and the v_max arrays (state in) to Adam's step
+    assert kernels["td-amsgrad"][0] > kernels["sbx-adam"][0] > 0 and kernels["td-amsgrad"][2] > kernels["sbx-adam"][2]
 
 
 def test_td_breakdown_prints_every_part(tmp_path: Path) -> None:
