@@ -46,7 +46,7 @@ def replacement_states(opt_state: Any) -> list[ScaleByDAmsGradState]:
 
     :param opt_state: an optax optimizer state
     """
-    return [node for node in damsgrad_states(opt_state) if isinstance(node.replaced, jax.Array)]
+    return [node for node in damsgrad_states(opt_state) if jax.tree.leaves(node.replaced)]  # () where not counting
 
 
 def replacement_counts(opt_state: Any) -> list[ReplacementReading]:

@@ -206,6 +206,8 @@ def test_replacement_counts_match_the_torch_optimizer() -> None:
     assert replaced.dtype == jnp.uint32 and reading.replaced.shape == (len(SHAPES),)
     for key, n in zip(sorted(SHAPES), reading.replaced):  # dict pytrees flatten in sorted key order
         assert int(n) == counts[id(tensors[key])].replaced, key
+    (on_host,) = jx.replacement_counts(jax.device_get(state))  # a state copied to the host (numpy) reads the same
+    np.testing.assert_array_equal(on_host.replaced, reading.replaced)
 
 
 def test_scale_by_damsgrad_counts_only_when_asked() -> None:
