@@ -206,10 +206,10 @@ def _t_weights(updates: Any, mu: Any, nu: Any, t_weight: jax.Array, *, b1: Any, 
     m_leaves, v_leaves = jax.tree.leaves(mu), jax.tree.leaves(nu)  # (the structure of updates)
     weights: list[Any] = [None] * len(g_leaves)
     groups: dict[Any, list[int]] = {}
-    for i, g in enumerate(g_leaves):
-        groups.setdefault(jnp.dtype(_accumulation_dtype(g.dtype)), []).append(i)
+    for i, m in enumerate(m_leaves):  # the params' dtype (m keeps it), as in torch and the check at init
+        groups.setdefault(jnp.dtype(_accumulation_dtype(m.dtype)), []).append(i)
     whole = len(groups) == 1  # every leaf in one dtype: the vector needs no gather or scatter
-    new_totals = t_weight
+    new_totals = jnp.asarray(t_weight)  # (a state on the host holds numpy arrays)
     for acc, indices in groups.items():
         sums = jnp.stack([_squared_distance(g_leaves[i], m_leaves[i], v_leaves[i], eps, acc) for i in indices])
         d = [float(max(g_leaves[i].size, 1)) for i in indices]  # an empty leaf's weight counts as a 1-element leaf's

@@ -116,6 +116,25 @@ def test_leaves_of_mixed_dtypes_step_as_each_leaf_alone(name: str) -> None:
             (alone_weight,) = damsgrad_state(alone_state).t_weight
             assert alone_weight.dtype == (jnp.float64 if key == "w" else jnp.float32)
             assert float(t_weights[key]) == float(alone_weight)
+        # a state copied to the host (numpy arrays) steps outside jit as on the device
+        g = jax.tree.map(jnp.asarray, grads[0])
+        tx = jx.preset(name)(learning_rate=1e-2)
+        on_device, on_host = tx.update(g, state, params)[1], tx.update(g, jax.device_get(state), params)[1]
+        np.testing.assert_array_equal(damsgrad_state(on_host).t_weight, damsgrad_state(on_device).t_weight)
+
+
+def test_t_weight_is_computed_in_the_params_dtype_whatever_the_updates_dtype() -> None:
+    """float64 params given float32 updates: t-Adam's weight runs in float64, as for float64 updates."""
+    with jax.enable_x64(True):
+        params = {"w": jnp.linspace(-1.0, 1.0, 12, dtype=jnp.float64)}
+        g32 = {"w": jnp.linspace(0.3, -0.7, 12, dtype=jnp.float32)}
+        tx = jx.td_amsgrad(learning_rate=1e-2)
+        state = tx.init(params)
+        state = tx.update({"w": jnp.ones(12, jnp.float64)}, state, params)[1]  # m, v away from 0
+        from_32 = damsgrad_state(tx.update(g32, state, params)[1]).t_weight
+        from_64 = damsgrad_state(tx.update({"w": g32["w"].astype(jnp.float64)}, state, params)[1]).t_weight
+        assert from_32.dtype == jnp.float64
+        np.testing.assert_array_equal(from_32, from_64)
 
 
 @pytest.mark.parametrize("given", [False, True])
