@@ -200,7 +200,7 @@ def _t_weights(updates: Any, mu: Any, nu: Any, t_weight: jax.Array, *, b1: Any, 
     Each leaf's distance is its own reduction; the weights' scalar algebra runs on the vector of every leaf's
     distance (one vector per accumulation dtype), and ``W`` stays one vector: under XLA on the CPU each fused
     loop, and each array in and out of a jitted step, costs some µs however small, and leaf by leaf that
-    algebra took three loops and two arrays per leaf.
+    algebra would be three loops and two arrays per leaf.
     """
     g_leaves, treedef = jax.tree.flatten(updates)
     m_leaves, v_leaves = jax.tree.leaves(mu), jax.tree.leaves(nu)  # (the structure of updates)
@@ -209,7 +209,8 @@ def _t_weights(updates: Any, mu: Any, nu: Any, t_weight: jax.Array, *, b1: Any, 
     for i, m in enumerate(m_leaves):  # the params' dtype (m keeps it), as in torch and the check at init
         groups.setdefault(jnp.dtype(_accumulation_dtype(m.dtype)), []).append(i)
     whole = len(groups) == 1  # every leaf in one dtype: the vector needs no gather or scatter
-    new_totals = jnp.asarray(t_weight)  # (a state on the host holds numpy arrays)
+    totals = jnp.asarray(t_weight)  # (a state on the host holds numpy arrays)
+    new_totals = totals
     for acc, indices in groups.items():
         sums = jnp.stack([_squared_distance(g_leaves[i], m_leaves[i], v_leaves[i], eps, acc) for i in indices])
         d = [float(max(g_leaves[i].size, 1)) for i in indices]  # an empty leaf's weight counts as a 1-element leaf's
@@ -221,8 +222,8 @@ def _t_weights(updates: Any, mu: Any, nu: Any, t_weight: jax.Array, *, b1: Any, 
             k, counts = jnp.asarray(k_dof).astype(acc), jnp.asarray(d, acc)
             numerator, offset = (k + 1) * counts, k * counts
         w = jnp.reciprocal(offset + sums) * numerator  # torch's number / tensor
-        total = (t_weight if whole else t_weight[np.asarray(indices)]).astype(acc) + w
-        factor, carried = w / total, (total * _cast(b1, acc)).astype(t_weight.dtype)
+        total = (totals if whole else totals[np.asarray(indices)]).astype(acc) + w
+        factor, carried = w / total, (total * _cast(b1, acc)).astype(totals.dtype)
         new_totals = carried if whole else new_totals.at[np.asarray(indices)].set(carried)
         for row, i in enumerate(indices):
             weights[i] = factor[row].astype(m_leaves[i].dtype)
